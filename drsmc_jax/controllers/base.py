@@ -1,0 +1,82 @@
+"""Controller interface and registry.
+
+A controller is an `init`/`update` pair over a `Params` pytree (what is tuned)
+and a `State` pytree (what changes each step), built by a factory that closes
+over static settings (control period, torque limits, nominal model). `vmap`
+over Params is a GA population; `grad` with respect to Params is a gradient
+step: one code path for both.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import numpy as np
+
+
+class Obs(NamedTuple):
+    """What a controller sees at control step `step` (time t = step * dt)."""
+    t: jax.Array  # () s
+    step: jax.Array  # () int
+    q: jax.Array  # (nj,) measured joint angles [rad] (noisy, delayed)
+    q_ref: jax.Array  # (nj,) desired joint angles q_d [rad]
+
+
+class Controller(NamedTuple):
+    name: str
+    params_type: type  # NamedTuple of per-joint (nj,) arrays
+    init: Callable[[Any, jax.Array], Any]  # (params, q0) -> state
+    update: Callable[[Any, Any, Obs], tuple[jax.Array, Any, dict]]  # -> (tau_cmd, state, aux)
+    check: Callable[[Any], None]  # raises ValueError naming the bad gain
+
+
+_REGISTRY: dict[str, Callable[..., Controller]] = {}
+
+
+def register(name: str):
+    def deco(factory):
+        _REGISTRY[name] = factory
+        return factory
+    return deco
+
+
+def names() -> tuple[str, ...]:
+    return tuple(_REGISTRY)
+
+
+def make(name: str, arm, **static) -> Controller:
+    """Build the registered controller `name` for `arm`."""
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown controller {name!r}; registered: {', '.join(_REGISTRY)}")
+    return _REGISTRY[name](arm, **static)
+
+
+def params_from_dict(ctrl: Controller, values: dict, nj: int, dtype=None):
+    """Build `ctrl.params_type` from {field: scalar or per-joint list}, checking fields and lengths."""
+    fields = ctrl.params_type._fields
+    unknown = sorted(set(values) - set(fields))
+    missing = [f for f in fields if f not in values]
+    if unknown:
+        raise ValueError(f"{ctrl.name} gains: unknown field(s) {unknown}; expected {list(fields)}")
+    if missing:
+        raise ValueError(f"{ctrl.name} gains: missing field(s) {missing}")
+    out = {}
+    for f in fields:
+        a = np.asarray(values[f], dtype=np.float64)
+        if a.ndim == 0:
+            a = np.full(nj, float(a))
+        if a.shape != (nj,):
+            raise ValueError(f"{ctrl.name} gains: field '{f}' has {a.size} values, the arm has {nj} joints")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{ctrl.name} gains: field '{f}' is not finite: {a.tolist()}")
+        out[f] = a
+    p = ctrl.params_type(**out)
+    ctrl.check(p)
+    import jax.numpy as jnp
+    dt = dtype or jnp.zeros(0).dtype
+    return jax.tree_util.tree_map(lambda v: jnp.asarray(v, dt), p)
+
+
+def require(cond, msg: str) -> None:
+    if not bool(np.all(cond)):
+        raise ValueError(msg)

@@ -1,0 +1,58 @@
+"""PID with derivative filter, output clipping and conditional-integration anti-windup."""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from drsmc_jax.controllers.base import Controller, Obs, register, require
+
+
+class PIDParams(NamedTuple):
+    kp: jax.Array  # (nj,) Nm/rad
+    ki: jax.Array  # (nj,) Nm/(rad s)
+    kd: jax.Array  # (nj,) Nm s/rad
+    tf: jax.Array  # (nj,) s, derivative low-pass time constant (0: none)
+
+
+class PIDState(NamedTuple):
+    integral: jax.Array  # (nj,) rad s, integral of e
+    e_prev: jax.Array  # (nj,) rad
+    d_filt: jax.Array  # (nj,) rad/s, filtered de/dt
+    started: jax.Array  # () bool, False until the first update
+
+
+def pid_update_math(params: PIDParams, state: PIDState, e, dt: float, u_max):
+    """One PID step on error e = q_d - q. Returns (u, new_state, u_unsaturated)."""
+    de = jnp.where(state.started, (e - state.e_prev) / dt, 0.0)
+    alpha = dt / (params.tf + dt)
+    d_filt = jnp.where(state.started, state.d_filt + alpha * (de - state.d_filt), 0.0)
+    u_raw = params.kp * e + params.ki * state.integral + params.kd * d_filt
+    u = jnp.clip(u_raw, -u_max, u_max)
+    # Anti-windup: freeze the integral while saturated and e pushes further in.
+    windup = (jnp.abs(u_raw) >= u_max) & (e * u_raw > 0)
+    integral = jnp.where(windup, state.integral, state.integral + e * dt)
+    return u, PIDState(integral, e, d_filt, jnp.asarray(True)), u_raw
+
+
+@register("pid")
+def make_pid(arm, *, u_max=None) -> Controller:
+    dt = arm.dt
+    u_max = np.asarray(arm.rated_torque if u_max is None else u_max, np.float64)
+
+    def init(params: PIDParams, q0) -> PIDState:
+        z = jnp.zeros_like(q0)
+        return PIDState(z, z, z, jnp.asarray(False))
+
+    def update(params: PIDParams, state: PIDState, obs: Obs):
+        e = obs.q_ref - obs.q
+        u, state, u_raw = pid_update_math(params, state, e, dt, jnp.asarray(u_max, e.dtype))
+        return u, state, {"integral": state.integral, "d_filt": state.d_filt}
+
+    def check(p: PIDParams) -> None:
+        for f in ("kp", "ki", "kd", "tf"):
+            require(np.asarray(getattr(p, f)) >= 0, f"pid gains: '{f}' must be >= 0, got {np.asarray(getattr(p, f)).tolist()}")
+
+    return Controller("pid", PIDParams, init, update, check)

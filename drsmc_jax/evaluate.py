@@ -1,0 +1,78 @@
+"""Scenario evaluation shared by the CLIs: metrics per joint from a Trace."""
+from __future__ import annotations
+
+import numpy as np
+
+from drsmc_jax import metrics
+
+
+def scenario_metrics(trace, sc_cfg: dict, dt: float) -> dict:
+    """Per-joint metrics for a (batched or single) trace of the scenario `sc_cfg`.
+
+    Step metrics apply to square/smooth_step references (first step window);
+    Table 2 metrics to scenarios with a disturbance.
+    """
+    q = trace.q
+    e = trace.q_ref - q
+    T = q.shape[-2]
+    out = {"iae": metrics.iae(e, dt), "ise": metrics.ise(e, dt), "chattering": metrics.chattering(trace.tau)}
+    form = sc_cfg.get("form", "square")
+    if form in ("square", "smooth_step"):
+        k0 = int(round(float(sc_cfg.get("t0", 0.0)) / dt))
+        half = 0.5 / float(sc_cfg.get("freq", 0.5)) if form == "square" else T * dt
+        k1 = min(T, k0 + int(round(half / dt)))
+        out.update(metrics.step_metrics(q, trace.q_ref, dt, k0, k1))
+    frac = float(sc_cfg.get("dist_tq_frac", 0.0))
+    if frac > 0 or float(sc_cfg.get("dist_const", 0.0)) != 0:
+        f = float(sc_cfg.get("dist_freq", 4.0))
+        cycle = 1.0 / f if f > 0 else 1.0 / float(sc_cfg.get("freq", 1.0))
+        out.update(metrics.disturbance_metrics(e, dt, float(sc_cfg.get("dist_t1", 0.5)), cycle))
+    out = metrics.to_numpy(out)
+    out["diverged"] = np.asarray(trace.diverged)
+    return out
+
+
+UNITS = {"rise_time": "s", "settling_time": "s", "overshoot": "%", "ess": "deg", "M_p": "deg",
+         "M_pp": "deg", "M_a": "deg", "iae": "deg s", "ise": "deg^2 s", "chattering": "Nm/step"}
+_DEG = {"ess": 1, "M_p": 1, "M_pp": 1, "M_a": 1, "iae": 1, "ise": 2}
+
+
+def display_value(name: str, v):
+    """Convert radians to degrees for display where the unit is deg."""
+    p = _DEG.get(name)
+    return np.asarray(v) * (180.0 / np.pi) ** p if p else np.asarray(v)
+
+
+def format_joint_table(m: dict, joint_names) -> str:
+    keys = [k for k in UNITS if k in m]
+    head = f"{'joint':<14}" + "".join(f"{k + ' [' + UNITS[k] + ']':>20}" for k in keys)
+    rows = [head, "-" * len(head)]
+    for j, name in enumerate(joint_names):
+        rows.append(f"{name:<14}" + "".join(f"{display_value(k, m[k])[j]:>20.5g}" for k in keys))
+    rows.append(f"{'mean':<14}" + "".join(f"{np.mean(display_value(k, m[k])):>20.5g}" for k in keys))
+    return "\n".join(rows)
+
+
+def plot_trace(path, trace, dt: float, joint_names, title: str = "") -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    q = np.rad2deg(np.asarray(trace.q))
+    qr = np.rad2deg(np.asarray(trace.q_ref))
+    tau = np.asarray(trace.tau)
+    t = np.arange(q.shape[0]) * dt
+    nj = q.shape[1]
+    fig, axes = plt.subplots(2, nj, figsize=(3.2 * nj, 6), sharex=True)
+    for j in range(nj):
+        axes[0, j].plot(t, qr[:, j], "k--", lw=1, label="reference")
+        axes[0, j].plot(t, q[:, j], lw=1.2, label="joint")
+        axes[0, j].set_title(joint_names[j], fontsize=9)
+        axes[1, j].plot(t, tau[:, j], lw=0.8)
+        axes[1, j].set_xlabel("time [s]")
+    axes[0, 0].set_ylabel("angle [deg]")
+    axes[1, 0].set_ylabel("torque [Nm]")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,115 @@
+"""The closed loop of Fig. 1 as one `lax.scan`:
+reference -> controller -> actuator -> plant (+ disturbance) -> sensor.
+
+`make_rollout` returns a pure single-scenario function; `vmap` it over any
+batch of (gains x scenario) pairs. A rollout that diverges (non-finite or
+out-of-bound state) is flagged, its plant state is frozen at the last good
+values and non-finite torques are zeroed, so it never poisons the batch.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from drsmc_jax import actuator as actuator_lib
+from drsmc_jax.controllers.base import Controller, Obs
+from drsmc_jax.plant import Arm, PlantState, physics_step
+from drsmc_jax.signals import (DEG, Disturbance, Reference, disturbance_value, reference_value,
+                               sensor_init, sensor_read)
+
+
+class Scenario(NamedTuple):
+    ref: Reference
+    dist: Disturbance
+    key: jax.Array  # PRNG key of the sensor noise
+    q0: jax.Array  # (nj,) initial joint angles [rad]
+
+
+class SensorConfig(NamedTuple):
+    noise_std_deg: float = 0.001  # Sec. 4.1
+    delay_steps: int = 1  # 1 ms at 1 kHz
+
+
+class Trace(NamedTuple):
+    """Per-step records, (T, nj) each (None where not recorded), plus the flag."""
+    q: jax.Array | None  # true joint angles at t_k
+    dq: jax.Array | None  # true joint velocities
+    q_meas: jax.Array | None  # measured angles the controller saw
+    q_ref: jax.Array | None  # desired angles q_d
+    tau_cmd: jax.Array | None  # controller output
+    tau: jax.Array | None  # applied motor torque (after the actuator)
+    dist: jax.Array | None  # external disturbance torque
+    aux: dict | None  # controller internals, e.g. ESO states
+    diverged: jax.Array  # () bool
+
+
+ALL_FIELDS = ("q", "dq", "q_meas", "q_ref", "tau_cmd", "tau", "dist", "aux")
+
+
+def make_rollout(arm: Arm, controller: Controller, horizon: int, *,
+                 sensor: SensorConfig = SensorConfig(), actuator: actuator_lib.Actuator | None = None,
+                 record: Sequence[str] = ALL_FIELDS, q_bound: float = 2 * np.pi,
+                 dq_bound: float = 50.0, mjx_model=None):
+    """Build `run(params, scenario) -> Trace` for `horizon` control steps.
+
+    q_bound: max |q - q0| [rad]; dq_bound: max |dq| [rad/s]; beyond either, or
+    with a non-finite state or torque command, the rollout is flagged diverged.
+    """
+    unknown = set(record) - set(ALL_FIELDS)
+    if unknown:
+        raise ValueError(f"unknown record field(s) {sorted(unknown)}; choose from {ALL_FIELDS}")
+    act = actuator if actuator is not None else actuator_lib.ideal(arm.rated_torque)
+    dt = arm.dt
+    delay = int(sensor.delay_steps)
+    noise_rad = float(sensor.noise_std_deg) * DEG
+
+    def run(params, scenario: Scenario) -> Trace:
+        q0 = scenario.q0
+        ps0 = PlantState(q0, jnp.zeros_like(q0))
+        carry0 = (ps0, controller.init(params, q0), sensor_init(q0, delay, scenario.key),
+                  act.init(arm.nj, q0.dtype), jnp.asarray(False))
+
+        def step(carry, k):
+            ps, cs, ss, as_, div = carry
+            t = k * dt
+            q_meas, ss = sensor_read(ss, ps.qpos, noise_rad, k)
+            q_ref = reference_value(scenario.ref, t)
+            tau_cmd, cs, aux = controller.update(params, cs, Obs(t, k, q_meas, q_ref))
+            tau, as_ = act.apply(as_, tau_cmd, ps.qvel)
+            cmd_ok = jnp.all(jnp.isfinite(tau_cmd))
+            tau = jnp.where(jnp.isfinite(tau), tau, 0.0)
+            dist = disturbance_value(scenario.dist, t)
+            new = physics_step(arm, ps, tau + dist, mjx_model)
+            bad = ~(cmd_ok & jnp.all(jnp.isfinite(new.qpos)) & jnp.all(jnp.isfinite(new.qvel))
+                    & jnp.all(jnp.abs(new.qpos - q0) <= q_bound) & jnp.all(jnp.abs(new.qvel) <= dq_bound))
+            div = div | bad
+            new = jax.tree_util.tree_map(lambda a, b: jnp.where(div, a, b), ps, new)
+            rec = dict(q=ps.qpos, dq=ps.qvel, q_meas=q_meas, q_ref=q_ref, tau_cmd=tau_cmd, tau=tau,
+                       dist=dist, aux=aux)
+            return (new, cs, ss, as_, div), {f: rec[f] for f in record}
+
+        carry, out = jax.lax.scan(step, carry0, jnp.arange(horizon))
+        return Trace(**{f: out.get(f) for f in ALL_FIELDS}, diverged=carry[-1])
+
+    return run
+
+
+def time_axis(arm: Arm, horizon: int) -> np.ndarray:
+    return np.arange(horizon) * arm.dt
+
+
+def stack_scenarios(scenarios: Sequence[Scenario]) -> Scenario:
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *scenarios)
+
+
+def rollout(arm: Arm, controller: Controller, params, scenario: Scenario, horizon: int, **kw) -> Trace:
+    """Convenience: jit one rollout; batch axis 0 of `params`/`scenario` if they carry one."""
+    run = make_rollout(arm, controller, horizon, **kw)
+    batched = np.ndim(scenario.q0) == 2
+    if batched:
+        p_axes = 0 if np.ndim(jax.tree_util.tree_leaves(params)[0]) == 2 else None
+        run = jax.vmap(run, in_axes=(p_axes, 0))
+    return jax.jit(run)(params, scenario)

@@ -1,0 +1,50 @@
+"""The entry points on tiny budgets, and clear errors for bad input."""
+import json
+import os
+
+import numpy as np
+import pytest
+
+from drsmc_jax import config as cfglib
+from train import simulate
+
+
+def test_simulate_default_writes_plot_and_metrics(tmp_path, capsys):
+    m = simulate.main(["--set", "scenario.square.horizon_s=0.6", "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert "rise_time" in out and "elfin_joint6" in out
+    assert (tmp_path / "pid_square.png").stat().st_size > 10_000
+    js = json.loads((tmp_path / "pid_square.json").read_text())
+    assert len(js["rise_time"]) == 6 and not m["diverged"]
+    assert np.all(np.asarray(m["rise_time"]) < 0.5)  # every joint reached 90% of the 15 deg step
+
+
+def test_simulate_disturbance_scenario_reports_table2(tmp_path, capsys):
+    m = simulate.main(["--scenario", "disturbance", "--set", "scenario.disturbance.horizon_s=3.0",
+                       "--out", str(tmp_path)])
+    assert {"M_p", "M_pp", "M_a"} <= set(m)
+    assert np.all(m["M_p"] >= m["M_a"])
+
+
+def test_bad_config_and_gains_are_refused(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        simulate.main(["--set", "arm.substeps=2"])
+    assert "unknown config field 'arm.substeps'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        simulate.main(["--set", "arm.mjcf='/no/such/arm.xml'"])
+    assert "arm model not found: '/no/such/arm.xml'" in capsys.readouterr().err
+    g = tmp_path / "g.json"
+    g.write_text(json.dumps({"schema": "drsmc-gains/1", "controller": "pid", "params": {"kp": 1}}))
+    with pytest.raises(SystemExit):
+        simulate.main(["--gains", str(g)])
+    assert "missing field(s) ['ki', 'kd', 'tf']" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        simulate.main(["--scenario", "nope"])
+    assert "unknown scenario 'nope'" in capsys.readouterr().err
+    with pytest.raises(cfglib.ConfigError, match="config field 'arm.q0_deg' has 2 values"):
+        cfg = cfglib.load_config(overrides=["arm.q0_deg=[1, 2]"])
+        cfglib.q0_from_config(cfg, cfglib.arm_from_config(cfg))
+
+
+def test_cpu_flag_is_set_before_jax_starts():
+    assert "--xla_cpu_use_fusion_emitters=false" in os.environ.get("XLA_FLAGS", "")
