@@ -76,3 +76,50 @@ def plot_trace(path, trace, dt: float, joint_names, title: str = "") -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+TABLE1 = (("rise_time", "t_r [s]"), ("settling_time", "t_s [s]"), ("overshoot", "overshoot [%]"),
+          ("ess", "e_ss [deg]"))
+TABLE2 = (("M_p", "M_p [deg]"), ("M_pp", "M_p-p [deg]"), ("M_a", "M_a [deg]"))
+EXTRA = (("iae", "IAE [deg s]"), ("chattering", "chattering [Nm/step]"))
+
+
+def format_compare_table(per_ctrl: dict) -> str:
+    """Paper-style table: metrics (mean over joints) as rows, controllers as columns."""
+    names = list(per_ctrl)
+    first = per_ctrl[names[0]]
+    rows = [r for r in TABLE1 + TABLE2 + EXTRA if r[0] in first]
+    head = f"{'':<22}" + "".join(f"{n.upper():>14}" for n in names)
+    lines = [head, "-" * len(head)]
+    for key, label in rows:
+        vals = [float(np.mean(display_value(key, per_ctrl[n][key]))) for n in names]
+        lines.append(f"{label:<22}" + "".join(f"{v:>14.5g}" for v in vals))
+    div = [n for n in names if bool(np.any(per_ctrl[n]["diverged"]))]
+    lines.append(f"{'diverged':<22}" + "".join(f"{('yes' if n in div else 'no'):>14}" for n in names))
+    return "\n".join(lines)
+
+
+def plot_compare(path, traces: dict, dt: float, joint_names, title: str = "") -> None:
+    """Fig. 6/7 style: each joint's angle under every controller, and their torques."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    names = list(traces)
+    nj = len(joint_names)
+    fig, axes = plt.subplots(2, nj, figsize=(3.2 * nj, 6), sharex=True)
+    first = traces[names[0]]
+    t = np.arange(np.asarray(first.q).shape[0]) * dt
+    for j in range(nj):
+        axes[0, j].plot(t, np.rad2deg(np.asarray(first.q_ref)[:, j]), "k--", lw=1, label="reference")
+        for n in names:
+            axes[0, j].plot(t, np.rad2deg(np.asarray(traces[n].q)[:, j]), lw=1.1, label=n.upper())
+            axes[1, j].plot(t, np.asarray(traces[n].tau)[:, j], lw=0.8)
+        axes[0, j].set_title(joint_names[j], fontsize=9)
+        axes[1, j].set_xlabel("time [s]")
+    axes[0, 0].set_ylabel("angle [deg]")
+    axes[1, 0].set_ylabel("torque [Nm]")
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -48,3 +48,15 @@ def test_bad_config_and_gains_are_refused(tmp_path, capsys):
 
 def test_cpu_flag_is_set_before_jax_starts():
     assert "--xla_cpu_use_fusion_emitters=false" in os.environ.get("XLA_FLAGS", "")
+
+
+def test_compare_all_four_track_the_square_wave(tmp_path, capsys):
+    per = simulate.main(["--compare", "--set", "scenario.square.horizon_s=1.0", "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert "DRSMC" in out and "e_ss [deg]" in out
+    assert set(per) == {"pid", "ladrc", "smc", "drsmc"}
+    for name, m in per.items():
+        assert not m["diverged"], name
+        assert np.all(np.isfinite(m["rise_time"])), name  # every joint reached 90% of the step
+    assert np.mean(per["drsmc"]["ess"]) < np.mean(per["pid"]["ess"])
+    assert (tmp_path / "compare_square.png").is_file()

@@ -1,6 +1,11 @@
 """Simulate one controller on one scenario; print per-joint metrics, save a plot.
 
     python -m train.simulate [--controller pid] [--gains FILE] [--scenario square]
+    python -m train.simulate --compare [--gains-dir DIR] [--scenario disturbance]
+
+--compare runs every registered controller on the same scenario in one
+batched rollout and prints a table like the paper's Table 1 (and Table 2 when
+the scenario has a disturbance).
 """
 from __future__ import annotations
 
@@ -15,8 +20,42 @@ import numpy as np
 from drsmc_jax import config as cfglib
 from drsmc_jax import controllers, evaluate
 from drsmc_jax.gains import GainsError, load_gains
+from drsmc_jax.controllers.base import combine
 from drsmc_jax.loop import make_rollout
 from train.common import base_parser, fail
+
+
+def _member(trace, i):
+    return jax.tree_util.tree_map(lambda x: x[i], trace)
+
+
+def compare(args, cfg, arm, scenario, horizon, sensor) -> dict:
+    names = controllers.names()
+    ctrls = tuple(controllers.make(n, arm) for n in names)
+    params = []
+    for c in ctrls:
+        f = pathlib.Path(args.gains_dir) / f"{c.name}.json" if args.gains_dir else None
+        params.append(load_gains(f, c, arm.nj) if f is not None and f.is_file() else cfglib.default_gains(cfg, c, arm.nj))
+    run = make_rollout(arm, combine(ctrls), horizon, sensor=sensor, record=("q", "q_ref", "tau", "tau_cmd"))
+    run = jax.jit(jax.vmap(run, in_axes=((0, None), None)))
+    t0 = time.perf_counter()
+    tr = jax.block_until_ready(run((jax.numpy.arange(len(ctrls)), tuple(params)), scenario))
+    wall = time.perf_counter() - t0
+    sc_cfg = cfg["scenario"][args.scenario]
+    traces = {n: _member(tr, i) for i, n in enumerate(names)}
+    per = {n: evaluate.scenario_metrics(traces[n], sc_cfg, arm.dt) for n in names}
+    print(f"compare on '{args.scenario}' ({horizon} steps, {len(names)} controllers in one batched rollout, "
+          f"{wall:.1f}s incl. compile; means over {arm.nj} joints)")
+    print(evaluate.format_compare_table(per))
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    png = out / f"compare_{args.scenario}.png"
+    evaluate.plot_compare(png, traces, arm.dt, arm.joint_names, f"comparison / {args.scenario}")
+    js = out / f"compare_{args.scenario}.json"
+    js.write_text(json.dumps({n: {k: np.asarray(evaluate.display_value(k, v)).tolist() for k, v in m.items()}
+                              for n, m in per.items()}, indent=1))
+    print(f"wrote {png} and {js}")
+    return per
 
 
 def main(argv=None) -> dict:
@@ -26,14 +65,18 @@ def main(argv=None) -> dict:
     p.add_argument("--scenario", default="square", help="scenario name from the config (square, sine, disturbance)")
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
     p.add_argument("--out", default="runs/simulate", help="folder for the plot and metrics JSON")
+    p.add_argument("--compare", action="store_true", help="run all controllers side by side")
+    p.add_argument("--gains-dir", default=None, help="with --compare: folder of <controller>.json gains files")
     args = p.parse_args(argv)
     try:
         cfg = cfglib.load_config(args.config, args.set)
         arm = cfglib.arm_from_config(cfg)
-        ctrl = controllers.make(args.controller, arm)
-        params = load_gains(args.gains, ctrl, arm.nj) if args.gains else cfglib.default_gains(cfg, ctrl, arm.nj)
         scenario, horizon = cfglib.scenario_from_config(cfg, args.scenario, arm, jax.random.PRNGKey(args.seed))
         sensor = cfglib.sensor_from_config(cfg)
+        if args.compare:
+            return compare(args, cfg, arm, scenario, horizon, sensor)
+        ctrl = controllers.make(args.controller, arm)
+        params = load_gains(args.gains, ctrl, arm.nj) if args.gains else cfglib.default_gains(cfg, ctrl, arm.nj)
     except (cfglib.ConfigError, GainsError, FileNotFoundError, ValueError) as exc:
         fail(str(exc))
     run = jax.jit(make_rollout(arm, ctrl, horizon, sensor=sensor))

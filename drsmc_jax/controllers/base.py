@@ -80,3 +80,30 @@ def params_from_dict(ctrl: Controller, values: dict, nj: int, dtype=None):
 def require(cond, msg: str) -> None:
     if not bool(np.all(cond)):
         raise ValueError(msg)
+
+
+def combine(members: tuple[Controller, ...]) -> Controller:
+    """One controller that runs every member and applies member `params[0]`'s output.
+
+    Params: (index (), tuple of member params). Lets several different laws
+    share one compiled, batched rollout (e.g. a side-by-side comparison);
+    every member's law is evaluated each step, so use it for small batches.
+    """
+    import jax.numpy as jnp
+
+    def init(params, q0):
+        _, ps = params
+        return tuple(c.init(p, q0) for c, p in zip(members, ps))
+
+    def update(params, state, obs):
+        idx, ps = params
+        outs = [c.update(p, s, obs) for c, p, s in zip(members, ps, state)]
+        taus = jnp.stack([o[0] for o in outs])
+        tau = taus[idx]
+        return tau, tuple(o[1] for o in outs), {}
+
+    def check(params):
+        for c, p in zip(members, params[1]):
+            c.check(p)
+
+    return Controller("+".join(c.name for c in members), tuple, init, update, check)

@@ -1,0 +1,147 @@
+"""Sliding mode control: the conventional law (ref [41]) and the paper's DRSMC (Eqs. 15-19).
+
+Surface (Eq. 15): s = c1 e1 + e2, e1 = ~q_d - q_a, e2 = d~q_d - dq_a.
+Reaching law (Eq. 16): ds/dt = -xi sgn(s) - k s.
+SMC:   tau = D (c1 e2 + dd~q_d + xi sgn(s) + k s) + C0 dq + G0,
+       dq_a from a filtered difference of the measured angle.
+DRSMC (Eq. 17): the same plus the ESO's compensation -D z3 and the bound term
+       f'_c = D ((zeta1 sigma3 + zeta2 f_u) . sgn(s) - zeta3 f_l)     (Eq. 19)
+       with zeta1 = exp(-t / tau_z1) and zeta2 = zeta3 = 1 for t < t0, else 0;
+       dq_a = z2, and the ESO runs on D0^-1 (u - C0 dq - G0) (Remark 2), so
+       z3 estimates only what the nominal model misses (f_w of Eq. 7).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from drsmc_jax import eso as eso_lib
+from drsmc_jax import td as td_lib
+from drsmc_jax.controllers.base import Controller, Obs, register
+from drsmc_jax.controllers.common import SWITCH_MODES, check_positive, diff_filter, switch, td_params
+from drsmc_jax.nominal import make_nominal
+
+
+class SMCParams(NamedTuple):
+    r0: jax.Array
+    h0: jax.Array
+    c: jax.Array
+    r1: jax.Array
+    c2: jax.Array
+    c1: jax.Array  # (nj,) 1/s, surface slope
+    xi: jax.Array  # (nj,) rad/s^2, switching gain
+    k: jax.Array  # (nj,) 1/s, proportional reaching gain
+    phi: jax.Array  # (nj,) rad/s, boundary layer (0: exact sgn)
+    tf: jax.Array  # (nj,) s, velocity filter time constant
+
+
+class SMCState(NamedTuple):
+    td: td_lib.TDState
+    y_prev: jax.Array
+    dq: jax.Array  # filtered velocity estimate
+    started: jax.Array
+
+
+class DRSMCParams(NamedTuple):
+    r0: jax.Array
+    h0: jax.Array
+    c: jax.Array
+    r1: jax.Array
+    c2: jax.Array
+    beta1: jax.Array
+    beta2: jax.Array
+    beta3: jax.Array
+    c1: jax.Array
+    xi: jax.Array
+    k: jax.Array
+    phi: jax.Array
+    sigma3: jax.Array  # (nj,) rad/s^2, ESO error bound (Eq. 13)
+    f_u: jax.Array  # (nj,) rad/s^2, upper bound of the initial-state error
+    f_l: jax.Array  # (nj,) rad/s^2, lower bound (f_u >= f_l)
+    tau_z1: jax.Array  # (nj,) s, decay time of zeta1
+    t0: jax.Array  # (nj,) s, switch-off time of zeta2, zeta3
+
+
+class DRSMCState(NamedTuple):
+    td: td_lib.TDState
+    eso: eso_lib.ESOState
+    b0u_prev: jax.Array  # (nj,) D0^-1 (u - C0 dq - G0) of the last step
+
+
+def _reach(c1, xi, k, phi, e1, e2, mode):
+    s = c1 * e1 + e2
+    sw = switch(s, phi, mode)
+    return s, sw, c1 * e2 + xi * sw + k * s
+
+
+@register("smc")
+def make_smc(arm, *, td_eps: float = 0.0, switch_mode: str = "sign", nominal_model=None) -> Controller:
+    if switch_mode not in SWITCH_MODES:
+        raise ValueError(f"switch_mode must be one of {SWITCH_MODES}, got {switch_mode!r}")
+    dt = arm.dt
+    u_max = np.asarray(arm.rated_torque, np.float64)
+    nom = make_nominal(arm, nominal_model)
+
+    def init(p: SMCParams, q0):
+        z = jnp.zeros_like(q0)
+        return SMCState(td_lib.td_init(q0), q0, z, jnp.asarray(False))
+
+    def update(p: SMCParams, s: SMCState, obs: Obs):
+        td = td_lib.td_update(td_params(p), s.td, obs.q_ref, dt, td_eps)
+        dq = diff_filter(obs.q, s.y_prev, s.dq, s.started, p.tf, dt)
+        e1, e2 = td.q1 - obs.q, td.q2 - dq
+        sv, _, v = _reach(p.c1, p.xi, p.k, p.phi, e1, e2, switch_mode)
+        D, h = nom.dynamics(obs.q, dq)
+        u = jnp.clip(D @ (v + td.q3) + h, -u_max, u_max)
+        aux = {"s": sv, "dq": dq, "q1": td.q1, "q2": td.q2, "q3": td.q3}
+        return u, SMCState(td, obs.q, dq, jnp.asarray(True)), aux
+
+    def check(p: SMCParams) -> None:
+        td_lib.td_check(td_params(p), dt, "smc")
+        check_positive(p, ("c1",), "smc", strict=True)
+        check_positive(p, ("xi", "k", "phi", "tf"), "smc")
+
+    return Controller("smc", SMCParams, init, update, check)
+
+
+@register("drsmc")
+def make_drsmc(arm, *, td_eps: float = 0.0, switch_mode: str = "sign", nominal_model=None) -> Controller:
+    if switch_mode not in SWITCH_MODES:
+        raise ValueError(f"switch_mode must be one of {SWITCH_MODES}, got {switch_mode!r}")
+    dt = arm.dt
+    u_max = np.asarray(arm.rated_torque, np.float64)
+    nom = make_nominal(arm, nominal_model)
+
+    def init(p: DRSMCParams, q0):
+        e = eso_lib.ESOParams(p.beta1, p.beta2, p.beta3)
+        return DRSMCState(td_lib.td_init(q0), eso_lib.eso_init(e, q0, dt), jnp.zeros_like(q0))
+
+    def update(p: DRSMCParams, s: DRSMCState, obs: Obs):
+        td = td_lib.td_update(td_params(p), s.td, obs.q_ref, dt, td_eps)
+        es = eso_lib.eso_update(s.eso, s.b0u_prev, obs.q)
+        z2, z3 = es.z[:, 1], es.z[:, 2]
+        e1, e2 = td.q1 - obs.q, td.q2 - z2
+        sv, sw, v = _reach(p.c1, p.xi, p.k, p.phi, e1, e2, switch_mode)
+        zeta1 = jnp.exp(-obs.t / p.tau_z1)
+        zeta23 = jnp.where(obs.t < p.t0, 1.0, 0.0)
+        bound = (zeta1 * p.sigma3 + zeta23 * p.f_u) * sw - zeta23 * p.f_l
+        D, h = nom.dynamics(obs.q, z2)
+        u = jnp.clip(D @ (v + td.q3 - z3 + bound) + h, -u_max, u_max)
+        b0u = jnp.linalg.solve(D, u - h)
+        aux = {"z1": es.z[:, 0], "z2": z2, "z3": z3, "s": sv, "b0u": b0u,
+               "q1": td.q1, "q2": td.q2, "q3": td.q3}
+        return u, DRSMCState(td, es, b0u), aux
+
+    def check(p: DRSMCParams) -> None:
+        td_lib.td_check(td_params(p), dt, "drsmc")
+        eso_lib.check(eso_lib.ESOParams(p.beta1, p.beta2, p.beta3), "drsmc")
+        check_positive(p, ("c1", "tau_z1"), "drsmc", strict=True)
+        check_positive(p, ("xi", "k", "phi", "sigma3", "f_u", "t0"), "drsmc")
+        if not np.all(np.asarray(p.f_u) >= np.asarray(p.f_l)):
+            raise ValueError(f"drsmc gains: need f_u >= f_l, got f_u={np.asarray(p.f_u).tolist()}, "
+                             f"f_l={np.asarray(p.f_l).tolist()}")
+
+    return Controller("drsmc", DRSMCParams, init, update, check)

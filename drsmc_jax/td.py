@@ -1,0 +1,71 @@
+"""Tracking differentiator (Eqs. 3-6): Han's fhan and the cascaded discrete TD.
+
+`fhan(x1, x2, r, h)` takes x2 already multiplied by the damping factor c, as
+in the paper's notation fhan(x1, c x2, r0, h0). With `eps > 0` every sgn()
+becomes tanh(./(eps d)) and |y| becomes sqrt(y^2 + (eps d)^2), d = r h^2:
+a smooth surrogate for gradients that tends to fhan as eps -> 0.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+def fhan(x1, x2, r, h, eps: float = 0.0):
+    """Eq. 6. x1: position error, x2: c * velocity, r: tracking gain r0, h: speed factor h0."""
+    d = r * h * h
+    if eps > 0:
+        w = eps * d
+        sgn = lambda x: jnp.tanh(x / w)
+        absf = lambda x: jnp.sqrt(x * x + w * w)
+    else:
+        sgn, absf = jnp.sign, jnp.abs
+    a0 = h * x2
+    y = x1 + a0
+    a1 = jnp.sqrt(d * (d + 8.0 * absf(y)))
+    a2 = a0 + sgn(y) * (a1 - d) / 2.0
+    s1 = (sgn(y + d) - sgn(y - d)) / 2.0
+    a = (a0 + y - a2) * s1 + a2
+    s2 = (sgn(a + d) - sgn(a - d)) / 2.0
+    return -r * (a / d - sgn(a)) * s2 - r * sgn(a)
+
+
+class TDParams(NamedTuple):
+    r0: jax.Array  # (nj,) tracking gain of stage 1 [rad/s^2]
+    h0: jax.Array  # (nj,) speed (filter) factor [s], >= the control period
+    c: jax.Array  # (nj,) damping factor of stage 1
+    r1: jax.Array  # (nj,) tracking gain of stage 2 [rad/s^3]
+    c2: jax.Array  # (nj,) damping factor of stage 2
+
+
+class TDState(NamedTuple):
+    q1: jax.Array  # (nj,) smoothed reference ~q_d
+    q2: jax.Array  # (nj,) its velocity
+    p2: jax.Array  # (nj,) stage-2 copy of q2 (q'_2 of Eq. 5)
+    q3: jax.Array  # (nj,) its acceleration
+
+
+def td_init(q_d0) -> TDState:
+    z = jnp.zeros_like(q_d0)
+    return TDState(q_d0, z, z, z)
+
+
+def td_update(p: TDParams, s: TDState, q_d, h: float, eps: float = 0.0) -> TDState:
+    """Eq. 5, one step of period h: stage 1 tracks q_d, stage 2 tracks stage 1's velocity."""
+    q1 = s.q1 + h * s.q2
+    q2 = s.q2 + h * fhan(s.q1 - q_d, p.c * s.q2, p.r0, p.h0, eps)
+    p2 = s.p2 + h * s.q3
+    q3 = s.q3 + h * fhan(s.p2 - s.q2, p.c2 * s.q3, p.r1, p.h0, eps)
+    return TDState(q1, q2, p2, q3)
+
+
+def td_check(p: TDParams, h: float, who: str) -> None:
+    import numpy as np
+    for f in ("r0", "h0", "r1", "c", "c2"):
+        v = np.asarray(getattr(p, f))
+        if not np.all(v > 0):
+            raise ValueError(f"{who} gains: TD '{f}' must be > 0, got {v.tolist()}")
+    if not np.all(np.asarray(p.h0) >= h - 1e-12):
+        raise ValueError(f"{who} gains: TD 'h0' must be >= the control period {h}s, got {np.asarray(p.h0).tolist()}")
