@@ -19,6 +19,9 @@ SCENARIO_KEYS = {"horizon_s", "form", "amp_deg", "freq", "t0", "dist_tq_frac", "
                  "dist_const", "phase", "offset_deg"}
 
 
+FREE_TABLES = ("scenario", "gains", "tune.bounds")  # users may add entries here
+
+
 class ConfigError(ValueError):
     pass
 
@@ -36,7 +39,7 @@ def _merge(base: dict, new: dict, where: str, free: bool = False) -> None:
             raise ConfigError(f"unknown config field '{name}'")
         if isinstance(v, dict) and isinstance(base.get(k), dict):
             # scenario and gains tables may be added by users
-            _merge(base[k], v, name, free=name in ("scenario", "gains") or where in ("scenario", "gains"))
+            _merge(base[k], v, name, free=name in FREE_TABLES or where in FREE_TABLES)
         else:
             base[k] = v
 
@@ -68,12 +71,13 @@ def load_config(path=None, overrides=()) -> dict:
         node = cfg
         for part in parts[:-1]:
             if part not in node or not isinstance(node[part], dict):
-                if node is cfg.get("scenario") or node is cfg.get("gains"):
+                if node is cfg.get("scenario") or node is cfg.get("gains") or node is cfg["tune"].get("bounds"):
                     node[part] = {}
                 else:
                     raise ConfigError(f"unknown config field '{key}'")
             node = node[part]
-        if parts[-1] not in node and not (len(parts) >= 2 and parts[0] in ("scenario", "gains")):
+        free = parts[0] in ("scenario", "gains") or parts[:2] == ["tune", "bounds"]
+        if parts[-1] not in node and not (len(parts) >= 2 and free):
             raise ConfigError(f"unknown config field '{key}'")
         node[parts[-1]] = _parse_value(val.strip())
     for name, sc in cfg.get("scenario", {}).items():

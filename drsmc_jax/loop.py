@@ -49,49 +49,85 @@ class Trace(NamedTuple):
 ALL_FIELDS = ("q", "dq", "q_meas", "q_ref", "tau_cmd", "tau", "dist", "aux")
 
 
-def make_rollout(arm: Arm, controller: Controller, horizon: int, *,
-                 sensor: SensorConfig = SensorConfig(), actuator: actuator_lib.Actuator | None = None,
-                 record: Sequence[str] = ALL_FIELDS, q_bound: float = 2 * np.pi,
-                 dq_bound: float = 50.0, mjx_model=None):
-    """Build `run(params, scenario) -> Trace` for `horizon` control steps.
+class Reducer(NamedTuple):
+    """Accumulates a result over the scan instead of stacking records (saves memory)."""
+    init: object  # (nj, dtype) -> acc
+    update: object  # (acc, rec: dict, k) -> acc; rec has the ALL_FIELDS entries
+    finalize: object  # acc -> result
 
-    q_bound: max |q - q0| [rad]; dq_bound: max |dq| [rad/s]; beyond either, or
-    with a non-finite state or torque command, the rollout is flagged diverged.
-    """
-    unknown = set(record) - set(ALL_FIELDS)
-    if unknown:
-        raise ValueError(f"unknown record field(s) {sorted(unknown)}; choose from {ALL_FIELDS}")
+
+def _make_step(arm, controller, sensor, actuator, q_bound, dq_bound, mjx_model):
     act = actuator if actuator is not None else actuator_lib.ideal(arm.rated_torque)
     dt = arm.dt
     delay = int(sensor.delay_steps)
     noise_rad = float(sensor.noise_std_deg) * DEG
 
-    def run(params, scenario: Scenario) -> Trace:
+    def init(params, scenario):
         q0 = scenario.q0
         ps0 = PlantState(q0, jnp.zeros_like(q0))
-        carry0 = (ps0, controller.init(params, q0), sensor_init(q0, delay, scenario.key),
-                  act.init(arm.nj, q0.dtype), jnp.asarray(False))
+        return (ps0, controller.init(params, q0), sensor_init(q0, delay, scenario.key),
+                act.init(arm.nj, q0.dtype), jnp.asarray(False))
 
-        def step(carry, k):
-            ps, cs, ss, as_, div = carry
-            t = k * dt
-            q_meas, ss = sensor_read(ss, ps.qpos, noise_rad, k)
-            q_ref = reference_value(scenario.ref, t)
-            tau_cmd, cs, aux = controller.update(params, cs, Obs(t, k, q_meas, q_ref))
-            tau, as_ = act.apply(as_, tau_cmd, ps.qvel)
-            cmd_ok = jnp.all(jnp.isfinite(tau_cmd))
-            tau = jnp.where(jnp.isfinite(tau), tau, 0.0)
-            dist = disturbance_value(scenario.dist, t)
-            new = physics_step(arm, ps, tau + dist, mjx_model)
-            bad = ~(cmd_ok & jnp.all(jnp.isfinite(new.qpos)) & jnp.all(jnp.isfinite(new.qvel))
-                    & jnp.all(jnp.abs(new.qpos - q0) <= q_bound) & jnp.all(jnp.abs(new.qvel) <= dq_bound))
-            div = div | bad
-            new = jax.tree_util.tree_map(lambda a, b: jnp.where(div, a, b), ps, new)
-            rec = dict(q=ps.qpos, dq=ps.qvel, q_meas=q_meas, q_ref=q_ref, tau_cmd=tau_cmd, tau=tau,
-                       dist=dist, aux=aux)
-            return (new, cs, ss, as_, div), {f: rec[f] for f in record}
+    def step(params, scenario, carry, k):
+        ps, cs, ss, as_, div = carry
+        q0 = scenario.q0
+        t = k * dt
+        q_meas, ss = sensor_read(ss, ps.qpos, noise_rad, k)
+        q_ref = reference_value(scenario.ref, t)
+        tau_cmd, cs, aux = controller.update(params, cs, Obs(t, k, q_meas, q_ref))
+        tau, as_ = act.apply(as_, tau_cmd, ps.qvel)
+        cmd_ok = jnp.all(jnp.isfinite(tau_cmd))
+        tau = jnp.where(jnp.isfinite(tau), tau, 0.0)
+        dist = disturbance_value(scenario.dist, t)
+        new = physics_step(arm, ps, tau + dist, mjx_model)
+        bad = ~(cmd_ok & jnp.all(jnp.isfinite(new.qpos)) & jnp.all(jnp.isfinite(new.qvel))
+                & jnp.all(jnp.abs(new.qpos - q0) <= q_bound) & jnp.all(jnp.abs(new.qvel) <= dq_bound))
+        div = div | bad
+        new = jax.tree_util.tree_map(lambda a, b: jnp.where(div, a, b), ps, new)
+        rec = dict(q=ps.qpos, dq=ps.qvel, q_meas=q_meas, q_ref=q_ref, tau_cmd=tau_cmd, tau=tau,
+                   dist=dist, aux=aux)
+        return (new, cs, ss, as_, div), rec
 
-        carry, out = jax.lax.scan(step, carry0, jnp.arange(horizon))
+    return init, step
+
+
+def make_rollout(arm: Arm, controller: Controller, horizon: int, *,
+                 sensor: SensorConfig = SensorConfig(), actuator: actuator_lib.Actuator | None = None,
+                 record: Sequence[str] = ALL_FIELDS, q_bound: float = 2 * np.pi,
+                 dq_bound: float = 50.0, mjx_model=None, reducer: Reducer | None = None,
+                 checkpoint: bool = False):
+    """Build `run(params, scenario) -> Trace` for `horizon` control steps.
+
+    q_bound: max |q - q0| [rad]; dq_bound: max |dq| [rad/s]; beyond either, or
+    with a non-finite state or torque command, the rollout is flagged diverged.
+    With `reducer`, `run` returns (reducer.finalize(acc), diverged) instead.
+    `checkpoint` wraps the scan body in jax.checkpoint (reverse mode through
+    long horizons stores one carry per step instead of every intermediate).
+    """
+    unknown = set(record) - set(ALL_FIELDS)
+    if unknown:
+        raise ValueError(f"unknown record field(s) {sorted(unknown)}; choose from {ALL_FIELDS}")
+    init, step = _make_step(arm, controller, sensor, actuator, q_bound, dq_bound, mjx_model)
+
+    def run(params, scenario: Scenario):
+        carry0 = init(params, scenario)
+        if reducer is None:
+            def body(carry, k):
+                carry, rec = step(params, scenario, carry, k)
+                return carry, {f: rec[f] for f in record}
+        else:
+            carry0 = (carry0, reducer.init(arm.nj, scenario.q0.dtype))
+
+            def body(carry, k):
+                inner, acc = carry
+                inner, rec = step(params, scenario, inner, k)
+                return (inner, reducer.update(acc, rec, k)), None
+        if checkpoint:
+            body = jax.checkpoint(body)
+        carry, out = jax.lax.scan(body, carry0, jnp.arange(horizon))
+        if reducer is not None:
+            (inner, acc) = carry
+            return reducer.finalize(acc), inner[-1]
         return Trace(**{f: out.get(f) for f in ALL_FIELDS}, diverged=carry[-1])
 
     return run

@@ -1,0 +1,441 @@
+"""Learning-based tuning (Sec. 3.1): the ESO stage under J (Eq. 25), the law
+stage under J_e (Eqs. 26-27), GA with checkpoint/resume, gradient refinement.
+
+ESO stage. By the separation principle the observer is tuned on the response
+of the arm under a simple excitation controller (PID): the excitation
+rollouts are simulated once per generation, and every ESO candidate replays
+them (measured angle and torque in, true states to score against). No plant
+simulation per candidate.
+
+Law stage. Every candidate is simulated in closed loop on `n_scenarios`
+training scenarios (amplitude, form, disturbance and noise seed), redrawn
+every generation; J_e is accumulated inside the scan.
+
+Every generation uses key fold_in(seed, g) for both its scenarios and its GA
+operators, so a run resumed from a checkpoint repeats an uninterrupted run.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import pathlib
+import tempfile
+import time
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from drsmc_jax import controllers, eso as eso_lib, ga, objectives, signals
+from drsmc_jax.config import ConfigError, q0_from_config, sensor_from_config
+from drsmc_jax.loop import Scenario, make_rollout
+from drsmc_jax.nominal import make_nominal
+
+ESO_FIELDS = ("beta1", "beta2", "beta3")
+INIT_KEY = 2 ** 31 - 1  # fold_in index of the initial population (generations use 0..G-1)
+
+
+# ---------------------------------------------------------------- scenarios
+class TrainDist(NamedTuple):
+    amp_deg: tuple = (10.0, 25.0)
+    freq: tuple = (0.25, 0.5)
+    forms: tuple = ("square", "smooth_step", "sine", "triangle")
+    dist_prob: float = 0.5
+    dist_frac_max: float = 0.1
+    dist_freq: tuple = (0.0, 4.0)
+
+
+def sample_scenarios(key, S: int, arm, q0, td: TrainDist, horizon_s: float) -> Scenario:
+    """S training scenarios: varied references (end of Sec. 3.1), Eq. 29 disturbances
+    on a random subset (random level up to dist_frac_max of rated torque, frequency,
+    start), and fresh sensor-noise keys."""
+    kr, kd1, kd2, kd3, kd4, kn = jax.random.split(key, 6)
+    nj = arm.nj
+    dtype = jnp.zeros(0).dtype
+    ref = signals.random_references(kr, S, nj, td.amp_deg, td.freq, td.forms)
+    ref = ref._replace(offset=ref.offset + jnp.asarray(q0, dtype))
+    on = jax.random.bernoulli(kd1, td.dist_prob, (S, 1))
+    frac = jax.random.uniform(kd2, (S, nj), dtype, 0.0, td.dist_frac_max)
+    tq = jnp.where(on, frac, 0.0) * jnp.asarray(arm.rated_torque, dtype)
+    fr = jax.random.uniform(kd3, (S, 1), dtype, *td.dist_freq) * jnp.ones((S, nj), dtype)
+    t1 = jax.random.uniform(kd4, (S,), dtype, 0.2 * horizon_s, 0.6 * horizon_s)
+    z1 = jnp.zeros((S, nj, 1), dtype)
+    dist = signals.Disturbance(tq=tq, freq=fr, t1=t1, const=jnp.zeros((S, nj), dtype),
+                               ms_amp=z1, ms_freq=z1, ms_phase=z1)
+    return Scenario(ref, dist, jax.random.split(kn, S), jnp.broadcast_to(jnp.asarray(q0, dtype), (S, nj)))
+
+
+# ---------------------------------------------------------------- settings
+@dataclasses.dataclass(frozen=True)
+class TuneSettings:
+    seed: int
+    ga: ga.GAConfig
+    n_scenarios: int
+    n_val_scenarios: int
+    horizon_s: float
+    checkpoint_every: int
+    refine_steps: int
+    refine_lr: float
+    refine_scenarios: int
+    refine_td_eps: float
+    refine_phi_min: float
+    train: TrainDist
+    eso_w: objectives.ESOWeights
+    law_w: objectives.LawWeights
+
+
+def settings_from_config(cfg: dict) -> TuneSettings:
+    t = cfg["tune"]
+    try:
+        gcfg = ga.GAConfig(population=int(t["population"]), islands=int(t["islands"]), elite=int(t["elite"]),
+                           crossover_fraction=float(t["crossover_fraction"]),
+                           migration_fraction=float(t["migration_fraction"]),
+                           migration_interval=int(t["migration_interval"]), tournament=int(t["tournament"]),
+                           mutation_scale=float(t["mutation_scale"]), mutation_shrink=float(t["mutation_shrink"]),
+                           generations=int(t["generations"]))
+        ga.check_config(gcfg)
+        tr = t["train"]
+        train = TrainDist(tuple(tr["amp_deg"]), tuple(tr["freq"]), tuple(tr["forms"]), float(tr["dist_prob"]),
+                          float(tr["dist_frac_max"]), tuple(tr["dist_freq"]))
+        for f in train.forms:
+            if f not in signals.FORMS:
+                raise ValueError(f"tune.train.forms: unknown form {f!r}; choose from {sorted(signals.FORMS)}")
+        s = TuneSettings(
+            seed=int(t["seed"]), ga=gcfg, n_scenarios=int(t["n_scenarios"]), n_val_scenarios=int(t["n_val_scenarios"]),
+            horizon_s=float(t["horizon_s"]), checkpoint_every=int(t["checkpoint_every"]),
+            refine_steps=int(t["refine_steps"]), refine_lr=float(t["refine_lr"]),
+            refine_scenarios=int(t["refine_scenarios"]), refine_td_eps=float(t["refine_td_eps"]),
+            refine_phi_min=float(t["refine_phi_min"]), train=train,
+            eso_w=objectives.ESOWeights(**{k: float(v) for k, v in t["eso_weights"].items()}),
+            law_w=objectives.LawWeights(**{k: float(v) for k, v in t["law_weights"].items()}))
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"config [tune]: {exc}") from exc
+    if s.n_scenarios < 1 or s.n_val_scenarios < 1 or s.horizon_s <= 0:
+        raise ConfigError("config [tune]: n_scenarios, n_val_scenarios >= 1 and horizon_s > 0 required")
+    return s
+
+
+def space_for(cfg: dict, table: str, params_type, nj: int) -> ga.Space:
+    bounds = cfg["tune"]["bounds"].get(table)
+    if not bounds:
+        raise ConfigError(f"config has no [tune.bounds.{table}] table")
+    unknown = sorted(set(bounds) - set(params_type._fields))
+    if unknown:
+        raise ConfigError(f"config [tune.bounds.{table}]: {unknown} are not parameters of "
+                          f"{params_type.__name__} ({list(params_type._fields)})")
+    try:
+        return ga.make_space(bounds, nj)
+    except ValueError as exc:
+        raise ConfigError(f"config [tune.bounds.{table}]: {exc}") from exc
+
+
+def assemble(base, space: ga.Space, values):
+    """base params ((nj,) leaves) with the tuned fields replaced by values (..., nj, d)."""
+    lead = values.shape[:-2]
+    out = {}
+    for f in base._fields:
+        if f in space.names:
+            out[f] = values[..., space.names.index(f)]
+        else:
+            v = jnp.asarray(getattr(base, f))
+            out[f] = jnp.broadcast_to(v, lead + v.shape)
+    return type(base)(**out)
+
+
+def _feasible(params):
+    """Per-joint feasibility (Remark 1) where the params hold ESO gains."""
+    if all(hasattr(params, f) for f in ESO_FIELDS):
+        return eso_lib.is_stable(eso_lib.ESOParams(*(getattr(params, f) for f in ESO_FIELDS)))
+    return None
+
+
+# ---------------------------------------------------------------- stages
+class Stage(NamedTuple):
+    name: str
+    space: ga.Space
+    base: object  # controller params the tuned fields go into
+    fitness: Callable  # (genes (P,nj,d), key) -> (P, nj), inf where infeasible/diverged
+    evaluate: Callable  # (params with (P,nj) leaves, key) -> (P, nj) on n_val fixed scenarios
+    loss: Callable  # (genes (nj,d), scenarios) -> scalar for gradient refinement
+    sample: Callable  # key -> scenarios for refinement
+
+
+def _excitation(arm, cfg, horizon):
+    pid = controllers.make("pid", arm)
+    from drsmc_jax.config import default_gains
+    p = default_gains(cfg, pid, arm.nj)
+    run = make_rollout(arm, pid, horizon, sensor=sensor_from_config(cfg), record=("q", "dq", "q_meas", "tau"))
+    return jax.vmap(run, in_axes=(None, 0)), p
+
+
+def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None) -> Stage:
+    """Tune (beta1, beta2, beta3[, b0]) of `controller`'s ESO under J (Eq. 25)."""
+    if controller not in ("ladrc", "drsmc"):
+        raise ConfigError(f"controller {controller!r} has no ESO to tune (use ladrc or drsmc)")
+    ctrl = controllers.make(controller, arm)
+    from drsmc_jax.config import default_gains
+    base = default_gains(cfg, ctrl, arm.nj) if base is None else base
+    space = space_for(cfg, f"eso_{controller}", ctrl.params_type, arm.nj)
+    horizon = int(round(settings.horizon_s / arm.dt))
+    excite, pid_p = _excitation(arm, cfg, horizon)
+    q0 = q0_from_config(cfg, arm)
+    dt = arm.dt
+    w = settings.eso_w
+    nom = make_nominal(arm)
+    b0_model = 1.0 / jnp.diag(nom.mass_matrix(jnp.asarray(q0)))
+
+    def data(key, S):
+        sc = sample_scenarios(key, S, arm, q0, settings.train, settings.horizon_s)
+        tr = excite(pid_p, sc)
+        u = tr.tau
+        if controller == "drsmc":  # ESO input D0^-1 (u - C0 dq - G0) (Remark 2)
+            def a_nom(y, dq, uu):
+                D, h = nom.dynamics(y, dq)
+                return jnp.linalg.solve(D, uu - h)
+            acc = jax.vmap(jax.vmap(a_nom))(tr.q_meas, tr.dq, u)
+        else:
+            acc = None
+        return dict(y=tr.q_meas, q=tr.q, dq=tr.dq, u=u, acc=acc, diverged=tr.diverged)
+
+    def replay(p, d):
+        """J (nj,) of ESO params p ((nj,) leaves) on one excitation trace d."""
+        ep = eso_lib.ESOParams(p.beta1, p.beta2, p.beta3)
+        b0 = p.b0 if controller == "ladrc" else b0_model
+        st = eso_lib.eso_init(ep, d["y"][0], dt)
+        T = d["y"].shape[0]
+
+        def body(carry, k):
+            s, j1, j2 = carry
+            b0u_prev = (b0 * d["u"][k - 1] if controller == "ladrc" else d["acc"][k - 1])
+            b0u_prev = jnp.where(k > 0, b0u_prev, 0.0)
+            s = eso_lib.eso_update(s, b0u_prev, d["y"][k])
+            z = s.z
+            t = k * dt
+            j1 = j1 + (w.l01 * t * jnp.abs(z[:, 0] - d["q"][k]) + w.l02 * t * jnp.abs(z[:, 1] - d["dq"][k]))
+            a, b = d["u"][k], w.l03 * b0 * z[:, 2]
+            j2 = jnp.maximum(j2, (a * a + b * b) / (jnp.abs(a * b) + w.j2_eps ** 2))
+            return (s, j1, j2), None
+
+        z0 = jnp.zeros(arm.nj, d["y"].dtype)
+        (s, j1, j2), _ = jax.lax.scan(body, (st, z0, z0), jnp.arange(T))
+        J = w.l1 * j1 * dt / (T * dt) + w.l2 * j2
+        return jnp.where(jnp.isfinite(J), J, jnp.inf)
+
+    def score(params, d):
+        """params (P, nj) leaves; d batched over S -> (P, nj)."""
+        J = jax.vmap(lambda p: jax.vmap(lambda dd: replay(p, dd))(d))(params)  # (P, S, nj)
+        J = jnp.where(d["diverged"][None, :, None], jnp.inf, J).mean(1)
+        ok = _feasible(params)
+        return jnp.where(ok, J, jnp.inf) if ok is not None else J
+
+    def fitness(genes, key):
+        return score(assemble(base, space, space.decode(genes)), data(key, settings.n_scenarios))
+
+    val_key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), 10 ** 6)
+
+    def evaluate(params, key=val_key):
+        return score(params, data(key, settings.n_val_scenarios))
+
+    def loss(g, d):
+        p = assemble(base, space, space.decode(g))
+        return jnp.mean(jax.vmap(lambda dd: replay(p, dd))(d))
+
+    return Stage("eso", space, base, jax.jit(fitness), jax.jit(evaluate), loss,
+                 lambda key: data(key, settings.refine_scenarios))
+
+
+def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None, table: str | None = None,
+              smooth: bool = False) -> Stage:
+    """Tune `controller`'s law parameters (or the fields of [tune.bounds.<table>]) under J_e."""
+    from drsmc_jax.config import default_gains
+    ctrl = controllers.make(controller, arm)
+    base = default_gains(cfg, ctrl, arm.nj) if base is None else base
+    space = space_for(cfg, table or controller, ctrl.params_type, arm.nj)
+    horizon = int(round(settings.horizon_s / arm.dt))
+    q0 = q0_from_config(cfg, arm)
+    sensor = sensor_from_config(cfg)
+    red = objectives.law_reducer(arm.dt, horizon, settings.law_w)
+    run = make_rollout(arm, ctrl, horizon, sensor=sensor, reducer=red)
+    # many candidates x scenarios: vmap over scenarios inside, candidates outside
+    batched = jax.vmap(jax.vmap(run, in_axes=(None, 0)), in_axes=(0, None))
+
+    def score(params, sc):
+        (J, _), div = batched(params, sc)  # (P, S, nj), (P, S)
+        J = jnp.where(div[..., None] | ~jnp.isfinite(J), jnp.inf, J).mean(1)
+        ok = _feasible(params)
+        return jnp.where(ok, J, jnp.inf) if ok is not None else J
+
+    def sample(key, S):
+        return sample_scenarios(key, S, arm, q0, settings.train, settings.horizon_s)
+
+    def fitness(genes, key):
+        return score(assemble(base, space, space.decode(genes)), sample(key, settings.n_scenarios))
+
+    val_key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), 10 ** 6)
+
+    def evaluate(params, key=val_key):
+        return score(params, sample(key, settings.n_val_scenarios))
+
+    # gradient refinement: smooth surrogates, checkpointed scan
+    if smooth or settings.refine_steps > 0:
+        kw = {} if controller == "pid" else {"td_eps": settings.refine_td_eps}
+        if controller in ("smc", "drsmc"):
+            kw["switch_mode"] = "tanh"
+        sctrl = controllers.make(controller, arm, **kw)
+        srun = jax.vmap(make_rollout(arm, sctrl, horizon, sensor=sensor, reducer=red, checkpoint=True),
+                        in_axes=(None, 0))
+    else:
+        srun = None
+
+    def loss(g, sc):
+        p = assemble(base, space, space.decode(g))
+        if "phi" in p._fields:  # the tanh surrogate needs a boundary layer
+            p = p._replace(phi=jnp.maximum(p.phi, settings.refine_phi_min))
+        (J, _), _ = srun(p, sc)
+        return jnp.mean(J)
+
+    return Stage("law", space, base, jax.jit(fitness), jax.jit(evaluate), loss,
+                 lambda key: sample(key, settings.refine_scenarios))
+
+
+# ---------------------------------------------------------------- GA driver
+class GAResult(NamedTuple):
+    genes: np.ndarray  # (P, nj, d) final population
+    fitness: np.ndarray  # (P, nj) its last training fitness
+    history: np.ndarray  # (G, nj) best training fitness per generation
+    hall: np.ndarray  # (G, nj, d) per joint, the genes of each generation's best
+    generations_run: int
+    seconds: float
+    evals_per_s: float  # candidate evaluations (candidate x scenario) per second
+
+
+def _fingerprint(stage: Stage, settings: TuneSettings, extra: str) -> str:
+    blob = json.dumps({"space": [stage.space.names, np.asarray(stage.space.lo).tolist(),
+                                 np.asarray(stage.space.hi).tolist()],
+                       "ga": settings.ga._asdict(), "seed": settings.seed, "S": settings.n_scenarios,
+                       "T": settings.horizon_s, "extra": extra}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _save_npz_atomic(path: pathlib.Path, **arrays) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp.npz", dir=path.parent)
+    os.close(fd)
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def run_ga(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pathlib.Path | None = None,
+           resume: bool = False, progress: bool = True, fingerprint_extra: str = "",
+           stop_after: int | None = None) -> GAResult:
+    """Run the GA for settings.ga.generations, checkpointing every settings.checkpoint_every.
+
+    `stop_after` ends the run early after that many generations (to test resume)."""
+    c = settings.ga
+    d = len(stage.space.names)
+    base_key = jax.random.PRNGKey(settings.seed)
+    fp = _fingerprint(stage, settings, fingerprint_extra)
+    step = jax.jit(lambda k, g, f, i: ga.ga_step(k, g, f, i, c))
+    start, history, hall = 0, [], []
+    genes = ga.init_population(jax.random.fold_in(base_key, INIT_KEY), c.population, nj, d, seeds)
+    if resume:
+        if ckpt is None or not ckpt.is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint at '{ckpt}'")
+        z = np.load(ckpt)
+        if str(z["fingerprint"]) != fp:
+            raise ValueError(f"checkpoint '{ckpt}' was written by a run with different settings "
+                             "(search space, GA, seed, scenarios or horizon); refusing to resume")
+        genes, start, history = jnp.asarray(z["genes"]), int(z["generation"]), list(z["history"])
+        hall = list(z["hall"])
+    bar = None
+    if progress:
+        try:
+            from tqdm.auto import tqdm
+            bar = tqdm(total=c.generations, initial=start, desc=f"GA {stage.name}", unit="gen", dynamic_ncols=True)
+        except ImportError:  # pragma: no cover
+            bar = None
+    fit = None
+    t_eval, n_eval = 0.0, 0
+    t0 = time.perf_counter()
+    g = start
+    for g in range(start, c.generations):
+        key = jax.random.fold_in(base_key, g)
+        k_sc, k_ga = jax.random.split(key)
+        te = time.perf_counter()
+        fit = stage.fitness(genes, k_sc)
+        best = np.asarray(jnp.min(jnp.where(jnp.isfinite(fit), fit, jnp.inf), axis=0))
+        if g > start:  # the first call compiles
+            t_eval += time.perf_counter() - te
+            n_eval += c.population * settings.n_scenarios
+        history.append(best)
+        hall.append(np.asarray(ga.best_of(genes, fit)[0]))
+        if g + 1 < c.generations:
+            genes = step(k_ga, genes, fit, g)
+        if bar is not None:
+            bar.set_postfix_str(f"best J mean {np.mean(best):.4g} (per joint {np.array2string(best, precision=3)})")
+            bar.update(1)
+        done = g + 1
+        if ckpt is not None and (done % settings.checkpoint_every == 0 or done == c.generations):
+            _save_npz_atomic(ckpt, genes=np.asarray(genes), generation=done, history=np.asarray(history),
+                             hall=np.asarray(hall), fingerprint=fp, last_fitness=np.asarray(fit))
+        if stop_after is not None and done >= stop_after:
+            break
+    if bar is not None:
+        bar.close()
+    if fit is None:  # resumed a finished run
+        fit = jnp.asarray(np.load(ckpt)["last_fitness"])
+    return GAResult(np.asarray(genes), np.asarray(fit), np.asarray(history), np.asarray(hall), len(history),
+                    time.perf_counter() - t0, n_eval / t_eval if t_eval > 0 else float("nan"))
+
+
+def select(stage: Stage, result: GAResult, *, top: int = 8, hall: int = 16, start_genes=None):
+    """Per joint, the best on the fixed validation scenarios among the final
+    population's `top` members, the last `hall` generations' bests and the
+    starting gains (so a noisy training draw never returns worse gains than the
+    start); returns genes (nj, d) of the assembled winner."""
+    f = np.where(np.isfinite(result.fitness), result.fitness, np.inf)
+    order = np.argsort(f, axis=0)[:top]  # (top, nj) member indices per joint
+    cand = [np.take_along_axis(result.genes, order[:, :, None], axis=0), result.hall[-hall:]]
+    if start_genes is not None:
+        cand.append(np.asarray(start_genes)[None])
+    cand = np.concatenate(cand, axis=0)  # (m, nj, d)
+    J = np.asarray(stage.evaluate(assemble(stage.base, stage.space, stage.space.decode(jnp.asarray(cand)))))
+    J = np.where(np.isfinite(J), J, np.inf)
+    pick = np.argmin(J, axis=0)
+    return cand[pick, np.arange(cand.shape[1])]
+
+
+def refine(stage: Stage, genes, settings: TuneSettings, *, progress: bool = True):
+    """optax descent from `genes` (nj, d) through the differentiable rollout; returns
+    (genes, loss_before, loss_after) on fixed refinement scenarios."""
+    sc = stage.sample(jax.random.fold_in(jax.random.PRNGKey(settings.seed), 10 ** 6 + 1))
+    vg = jax.jit(jax.value_and_grad(stage.loss))
+    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(settings.refine_lr))
+    g = jnp.asarray(genes)
+    st = opt.init(g)
+    best_g, first, best = g, None, np.inf
+    for i in range(settings.refine_steps):
+        val, grad = vg(g, sc)
+        val = float(val)
+        if first is None:
+            first = val
+        if np.isfinite(val) and val < best:
+            best, best_g = val, g
+        if not bool(jnp.all(jnp.isfinite(grad))):
+            break
+        upd, st = opt.update(grad, st, g)
+        g = jnp.clip(optax.apply_updates(g, upd), 0.0, 1.0)
+        if progress:
+            print(f"  refine step {i + 1}/{settings.refine_steps}: loss {val:.5g}", flush=True)
+    final = float(stage.loss(g, sc))
+    if np.isfinite(final) and final < best:
+        best, best_g = final, g
+    return np.asarray(best_g), first, best

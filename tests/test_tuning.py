@@ -1,0 +1,168 @@
+"""Objectives against NumPy references; the tuning stages on tiny budgets; resume; refinement."""
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from drsmc_jax import config as cfglib
+from drsmc_jax import controllers, eso as eso_lib, objectives, tuning
+from drsmc_jax.gains import load_gains
+from drsmc_jax.loop import SensorConfig, make_rollout, stack_scenarios
+
+TINY = ["tune.population=8", "tune.islands=2", "tune.elite=1", "tune.generations=4", "tune.migration_interval=2",
+        "tune.horizon_s=0.5", "tune.n_scenarios=2", "tune.n_val_scenarios=3", "tune.checkpoint_every=2",
+        "tune.law_weights.T0=0.2", "tune.law_weights.dT=0.1"]
+# the ESO stage replays recorded data (no plant per candidate): a larger budget is cheap
+ESO_BUDGET = TINY + ["tune.population=24", "tune.generations=6"]
+DT = 1e-3
+
+
+def np_eso_J(z, q, dq, u, b0, w):
+    T, nj = q.shape
+    J = np.zeros(nj)
+    for n in range(nj):
+        j1 = sum((w.l01 * k * DT * abs(z[k, n, 0] - q[k, n]) + w.l02 * k * DT * abs(z[k, n, 1] - dq[k, n])) * DT
+                 for k in range(T)) / (T * DT)
+        j2 = max(abs(u[k, n] / (w.l03 * b0[n] * z[k, n, 2]) + w.l03 * b0[n] * z[k, n, 2] / u[k, n]) for k in range(T))
+        J[n] = w.l1 * j1 + w.l2 * j2
+    return J
+
+
+def np_law_J(q, dq, qr, w):
+    T, nj = q.shape
+    J = np.zeros(nj)
+    for n in range(nj):
+        e1 = qr[:, n] - q[:, n]
+        dqr = np.array([0.0] + [(qr[k, n] - qr[k - 1, n]) / DT for k in range(1, T)])
+        e2 = dqr - dq[:, n]
+        j1 = np.mean(w.e01 * np.abs(e1) + w.e02 * np.abs(e2))
+        amp = max(max(abs(qr[k, n] - qr[0, n]) for k in range(T)), w.a_min)
+        k0 = int(round(w.T0 / DT))
+        j2 = max(abs(e1[k]) for k in range(k0, T)) / amp
+        k1 = T - int(round(w.dT / DT))
+        j3 = np.mean(np.abs(e1[k1:]))
+        J[n] = w.l1 * j1 + w.l2 * j2 + w.l3 * j3
+    return J
+
+
+def test_eso_objective_matches_eq25(rng):
+    T, nj = 300, 3
+    z = rng.normal(size=(T, nj, 3)); q = rng.normal(size=(T, nj)); dq = rng.normal(size=(T, nj))
+    u = rng.uniform(1, 5, (T, nj)) * rng.choice([-1, 1], (T, nj)); b0 = rng.uniform(0.5, 2, nj)
+    z[..., 2] = np.where(np.abs(z[..., 2]) < 0.3, 0.3, z[..., 2])  # away from the guard
+    w = objectives.ESOWeights(j2_eps=1e-9)
+    J, _ = jax.jit(lambda *a: objectives.eso_objective(*a, DT, w))(z, q, dq, u, b0)
+    np.testing.assert_allclose(J, np_eso_J(z, q, dq, u, b0, w), rtol=1e-9)
+    # the guard keeps J finite when u or z3 vanish
+    u0 = u.copy(); u0[5] = 0.0
+    Jg, _ = objectives.eso_objective(z, q, dq, u0, b0, DT, objectives.ESOWeights())
+    assert np.all(np.isfinite(np.asarray(Jg)))
+
+
+@pytest.fixture(scope="module")
+def pid_trace(arm, pid, pid_gains, cfg):
+    from tests.test_loop import _scenario
+    q0 = np.deg2rad(np.asarray(cfg["arm"]["q0_deg"]))
+    scs = stack_scenarios([_scenario(arm, q0, amp=a, tq=0.05) for a in (14.0, -11.0)])
+    w = objectives.LawWeights(T0=0.2, dT=0.1)
+    full = jax.jit(jax.vmap(make_rollout(arm, pid, 400, record=("q", "dq", "q_ref")), in_axes=(None, 0)))
+    red = jax.jit(jax.vmap(make_rollout(arm, pid, 400, reducer=objectives.law_reducer(DT, 400, w)), in_axes=(None, 0)))
+    return full(pid_gains, scs), red(pid_gains, scs), w
+
+
+def test_law_objective_and_in_scan_reducer_match_eqs26_27(pid_trace):
+    tr, ((Jr, parts), div), w = pid_trace
+    J, _ = objectives.law_objective(tr.q, tr.dq, tr.q_ref, DT, w)
+    for b in range(2):
+        want = np_law_J(np.asarray(tr.q[b]), np.asarray(tr.dq[b]), np.asarray(tr.q_ref[b]), w)
+        np.testing.assert_allclose(J[b], want, rtol=1e-9)
+        np.testing.assert_allclose(Jr[b], want, rtol=1e-9)
+    assert not np.any(np.asarray(div))
+
+
+def test_eso_stage_replay_equals_explicit_observer(cfg, arm):
+    cfg = cfglib.load_config(overrides=TINY)
+    s = tuning.settings_from_config(cfg)
+    st = tuning.eso_stage(arm, cfg, "ladrc", s)
+    d = st.sample(jax.random.PRNGKey(5))
+    g = st.space.encode(np.stack([np.asarray(getattr(st.base, n)) for n in st.space.names], -1))
+    got = float(st.loss(jnp.asarray(g), d))
+    p = st.base
+    Js = []
+    for i in range(d["y"].shape[0]):
+        y, u = d["y"][i], d["u"][i]
+        def body(s_, k):
+            s_ = eso_lib.eso_update(s_, jnp.where(k > 0, p.b0 * u[k - 1], 0.0), y[k])
+            return s_, s_.z
+        z = jax.lax.scan(body, eso_lib.eso_init(eso_lib.ESOParams(p.beta1, p.beta2, p.beta3), y[0], DT),
+                         jnp.arange(y.shape[0]))[1]
+        Js.append(np.asarray(objectives.eso_objective(z, d["q"][i], d["dq"][i], u, p.b0, DT, s.eso_w)[0]))
+    np.testing.assert_allclose(got, np.mean(Js), rtol=1e-9)
+
+
+def test_tune_eso_small_budget_beats_defaults_and_resumes(tmp_path, capsys):
+    from train import tune_eso
+    full = tune_eso.main(["--controller", "ladrc", "--out", str(tmp_path / "a"), "--no-progress"]
+                         + sum([["--set", s] for s in ESO_BUDGET], []))
+    assert np.all(full["J_tuned"] < full["J_default"])  # every joint improved on the validation set
+    doc = json.loads((tmp_path / "a" / "ladrc_eso.json").read_text())
+    assert doc["schema"] == "drsmc-gains/1" and doc["meta"]["stage"] == "ladrc_eso"
+    assert len(doc["objective"]["per_joint"]) == 6 and doc["meta"]["package_version"]
+    arm = cfglib.arm_from_config(cfglib.load_config())
+    load_gains(tmp_path / "a" / "ladrc_eso.json", controllers.make("ladrc", arm), 6)  # valid, stable
+    # interrupted after 3 of 6 generations, then resumed: the same result
+    args = ["--controller", "ladrc", "--out", str(tmp_path / "b"), "--no-progress"] + sum([["--set", s] for s in ESO_BUDGET], [])
+    part = tune_eso.main(args, stop_after=3)
+    assert part["stopped"] and (tmp_path / "b" / "ladrc_eso.ckpt.npz").is_file()
+    res = tune_eso.main(args + ["--resume"])
+    a = json.loads((tmp_path / "a" / "ladrc_eso.json").read_text())["params"]
+    b = json.loads((tmp_path / "b" / "ladrc_eso.json").read_text())["params"]
+    for k in a:
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-12, err_msg=k)
+    # a checkpoint from other settings is refused
+    with pytest.raises(SystemExit):
+        tune_eso.main(args + ["--resume", "--set", "tune.seed=9"])
+    assert "different settings" in capsys.readouterr().err
+
+
+def test_tune_controller_small_budget_beats_defaults(tmp_path):
+    from train import tune_controller
+    r = tune_controller.main(["--controller", "pid", "--out", str(tmp_path), "--no-progress"]
+                             + sum([["--set", s] for s in TINY], []))
+    assert np.all(r["J_tuned"] < r["J_default"])
+    assert (tmp_path / "pid.json").is_file()
+
+
+def test_diverged_and_infeasible_candidates_score_inf(arm):
+    cfg = cfglib.load_config(overrides=TINY)
+    s = tuning.settings_from_config(cfg)
+    st = tuning.law_stage(arm, cfg, "pid", s)
+    good = st.base
+    bad_nan = good._replace(kp=good.kp.at[2].set(jnp.nan))
+    params = jax.tree_util.tree_map(lambda *x: jnp.stack(x), good, bad_nan)
+    J = np.asarray(st.evaluate(params))
+    assert np.all(np.isfinite(J[0])) and np.all(np.isinf(J[1]))
+    # unstable ESO gains are infeasible without crashing the batch
+    est = tuning.eso_stage(arm, cfg, "drsmc", s)
+    b = est.base
+    unstable = b._replace(beta3=b.beta1 * b.beta2 * 2.0)
+    J = np.asarray(est.evaluate(jax.tree_util.tree_map(lambda *x: jnp.stack(x), b, unstable)))
+    assert np.all(np.isfinite(J[0])) and np.all(np.isinf(J[1]))
+
+
+def test_gradient_refinement_matches_fd_and_descends(arm):
+    cfg = cfglib.load_config(overrides=TINY + ["tune.horizon_s=0.25", "tune.refine_steps=3", "tune.refine_scenarios=1",
+                                               "tune.refine_lr=0.02"])
+    s = tuning.settings_from_config(cfg)
+    st = tuning.law_stage(arm, cfg, "pid", s)
+    g0 = jnp.asarray(st.space.encode(np.stack([np.asarray(getattr(st.base, n)) for n in st.space.names], -1)))
+    sc = st.sample(jax.random.PRNGKey(3))
+    val, grad = jax.jit(jax.value_and_grad(st.loss))(g0, sc)
+    v = jnp.asarray(np.random.default_rng(0).normal(size=g0.shape))
+    eps = 1e-4
+    fd = (st.loss(g0 + eps * v, sc) - st.loss(g0 - eps * v, sc)) / (2 * eps)
+    np.testing.assert_allclose(float(jnp.sum(grad * v)), float(fd), rtol=0.02)
+    g1, before, after = tuning.refine(st, g0, s, progress=False)
+    assert after < before

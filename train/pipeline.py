@@ -1,0 +1,60 @@
+"""The full design process of Sec. 3.1 for one controller (or all four):
+ESO under J, then the law under J_e with that ESO, then a joint fine-tune of
+ESO and law together under J_e (separation principle, then the complete
+closed-loop response).
+
+    python -m train.pipeline --controller drsmc [--config configs/paper.toml]
+    python -m train.pipeline --controller all      # four controllers, same budget, then --compare
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import pathlib
+
+import drsmc_jax  # noqa: F401  (sets the CPU XLA flag before JAX starts)
+
+from drsmc_jax import controllers, tuning
+from train import simulate, tuning_cli
+
+HAS_ESO = ("ladrc", "drsmc")
+
+
+def run_one(args, cfg, arm, settings, controller: str) -> dict:
+    print(f"=== {controller} ===")
+    base = tuning_cli.load_base(None, cfg, arm, controller)
+    if controller in HAS_ESO:
+        st = tuning.eso_stage(arm, cfg, controller, settings, base)
+        base = tuning_cli.run_stage(args, cfg, arm, settings, st, controller, f"{controller}_eso", "J", base)["params"]
+    st = tuning.law_stage(arm, cfg, controller, settings, base)
+    r = tuning_cli.run_stage(args, cfg, arm, settings, st, controller, f"{controller}_law", "J_e", base)
+    base = r["params"]
+    # joint fine-tune over the ESO and law parameters together, seeded with the result so far
+    fcfg = copy.deepcopy(cfg)
+    bounds = fcfg["tune"]["bounds"]
+    joint = dict(bounds.get(f"eso_{controller}", {}))
+    joint.update(bounds[controller])
+    bounds[f"joint_{controller}"] = joint
+    fine = dataclasses.replace(settings, ga=settings.ga._replace(generations=max(2, settings.ga.generations // 3)))
+    st = tuning.law_stage(arm, fcfg, controller, fine, base, table=f"joint_{controller}")
+    return tuning_cli.run_stage(args, fcfg, arm, fine, st, controller, controller, "J_e", base)
+
+
+def main(argv=None):
+    p = tuning_cli.parser(__doc__, controllers.names() + ("all",))
+    args = p.parse_args(argv)
+    cfg, arm, settings = tuning_cli.setup(args)
+    names = controllers.names() if args.controller == "all" else (args.controller,)
+    results = {n: run_one(args, cfg, arm, settings, n) for n in names}
+    if args.controller == "all":
+        out = pathlib.Path(args.out)
+        base = ["--gains-dir", str(out), "--out", str(out)] + sum([["--set", s] for s in args.set], [])
+        if args.config:
+            base += ["--config", args.config]
+        for scen in ("square", "disturbance"):
+            simulate.main(["--compare", "--scenario", scen] + base)
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,84 @@
+"""Parameter sweeps: run a tuning stage over a grid or list of config overrides.
+
+    python -m train.sweep --stage controller --controller drsmc \
+        --grid tune.seed=0,1,2 --grid tune.law_weights.l3=500,2000
+    python -m train.sweep --stage eso --point "tune.seed=0" --point "tune.seed=1 tune.population=64"
+
+Each point runs in <out>/point_<i>/ and writes point.json (its overrides, the
+objective per joint, default vs tuned, time); the sweep writes summary.json
+and summary.csv and prints the table. Points run one after the other on the
+current device (each compiles its own rollout).
+"""
+from __future__ import annotations
+
+import csv
+import itertools
+import json
+import pathlib
+import shlex
+
+import drsmc_jax  # noqa: F401  (sets the CPU XLA flag before JAX starts)
+import numpy as np
+
+from drsmc_jax import controllers
+from train import tune_controller, tune_eso
+from train.common import base_parser, fail
+
+
+def points_from(grids, points):
+    out = [shlex.split(p) for p in points]
+    if grids:
+        axes = []
+        for g in grids:
+            if "=" not in g:
+                fail(f"--grid {g!r} must look like key=v1,v2,...")
+            k, vals = g.split("=", 1)
+            axes.append([f"{k}={v}" for v in vals.split(",")])
+        out += [list(c) for c in itertools.product(*axes)]
+    if not out:
+        fail("give at least one --grid or --point")
+    return out
+
+
+def main(argv=None):
+    p = base_parser(__doc__)
+    p.add_argument("--stage", choices=("eso", "controller"), default="controller")
+    p.add_argument("--controller", default="drsmc", choices=controllers.names())
+    p.add_argument("--grid", action="append", default=[], help="key=v1,v2,... (cartesian product)")
+    p.add_argument("--point", action="append", default=[], help="one point: 'key=v key2=v2'")
+    p.add_argument("--out", default="runs/sweep")
+    args = p.parse_args(argv)
+    pts = points_from(args.grid, args.point)
+    out = pathlib.Path(args.out)
+    rows = []
+    for i, ov in enumerate(pts):
+        pdir = out / f"point_{i}"
+        argv_i = ["--controller", args.controller, "--out", str(pdir), "--no-progress"]
+        argv_i += sum([["--set", s] for s in args.set + ov], [])
+        if args.config:
+            argv_i += ["--config", args.config]
+        print(f"--- point {i}: {' '.join(ov)}")
+        mod = tune_eso if args.stage == "eso" else tune_controller
+        r = mod.main(argv_i)
+        row = {"point": i, "overrides": ov, "gains": r["path"],
+               "J_default": np.asarray(r["J_default"]).tolist(), "J_tuned": np.asarray(r["J_tuned"]).tolist(),
+               "J_tuned_mean": float(np.mean(r["J_tuned"])), "seconds": r["result"].seconds}
+        (pdir / "point.json").write_text(json.dumps(row, indent=1))
+        rows.append(row)
+    (out / "summary.json").write_text(json.dumps(rows, indent=1))
+    with open(out / "summary.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["point", "overrides", "J_tuned_mean", "J_default_mean", "seconds", "gains"])
+        for r in rows:
+            w.writerow([r["point"], " ".join(r["overrides"]), r["J_tuned_mean"], float(np.mean(r["J_default"])),
+                        f"{r['seconds']:.1f}", r["gains"]])
+    print(f"\n{'point':<6}{'overrides':<50}{'J tuned (mean)':>16}{'J default':>12}{'s':>8}")
+    for r in rows:
+        print(f"{r['point']:<6}{' '.join(r['overrides'])[:49]:<50}{r['J_tuned_mean']:>16.5g}"
+              f"{float(np.mean(r['J_default'])):>12.5g}{r['seconds']:>8.1f}")
+    print(f"wrote {out / 'summary.csv'}")
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,28 @@
+"""Tune the ESO (beta1, beta2, beta3[, b0]) of LADRC or DRSMC under J (Eq. 25).
+
+    python -m train.tune_eso [--controller drsmc] [--config configs/paper.toml] [--set tune.seed=1] [--resume]
+
+Writes <out>/<controller>_eso.json: the controller's full gains with the tuned
+ESO (load it with train.simulate --gains or train.tune_controller --base).
+"""
+from __future__ import annotations
+
+import drsmc_jax  # noqa: F401  (sets the CPU XLA flag before JAX starts)
+
+from drsmc_jax import tuning
+from train import tuning_cli
+
+
+def main(argv=None, stop_after=None):
+    p = tuning_cli.parser(__doc__, ("drsmc", "ladrc"))
+    p.add_argument("--base", default=None, help="gains JSON to start from (default: the config's gains)")
+    args = p.parse_args(argv)
+    cfg, arm, settings = tuning_cli.setup(args)
+    base = tuning_cli.load_base(args.base, cfg, arm, args.controller)
+    stage = tuning.eso_stage(arm, cfg, args.controller, settings, base)
+    return tuning_cli.run_stage(args, cfg, arm, settings, stage, args.controller, f"{args.controller}_eso", "J",
+                                base, stop_after=stop_after)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,104 @@
+"""Shared driver of train.tune_eso, train.tune_controller, train.pipeline and train.sweep."""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from drsmc_jax import config as cfglib
+from drsmc_jax import controllers, tuning
+from drsmc_jax.gains import GainsError, load_gains, save_gains
+from train.common import base_parser, fail
+
+
+def parser(description: str, controllers_allowed) -> argparse.ArgumentParser:
+    p = base_parser(description)
+    p.add_argument("--controller", default="drsmc", choices=controllers_allowed)
+    p.add_argument("--out", default="runs/tune", help="folder for gains JSON, checkpoints and summaries")
+    p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def setup(args):
+    try:
+        cfg = cfglib.load_config(args.config, args.set)
+        arm = cfglib.arm_from_config(cfg)
+        settings = tuning.settings_from_config(cfg)
+    except (cfglib.ConfigError, FileNotFoundError, ValueError) as exc:
+        fail(str(exc))
+    return cfg, arm, settings
+
+
+def load_base(path, cfg, arm, controller):
+    ctrl = controllers.make(controller, arm)
+    if path:
+        try:
+            return load_gains(path, ctrl, arm.nj)
+        except GainsError as exc:
+            fail(str(exc))
+    return cfglib.default_gains(cfg, ctrl, arm.nj)
+
+
+def _one(params):
+    return jax.tree_util.tree_map(lambda v: jnp.asarray(v)[None], params)
+
+
+def summary_table(names, before, after, label: str) -> str:
+    head = f"{'joint':<14}{label + ' default':>16}{label + ' tuned':>16}{'change':>10}"
+    rows = [head, "-" * len(head)]
+    for j, n in enumerate(names):
+        ch = (after[j] - before[j]) / abs(before[j]) * 100 if np.isfinite(before[j]) and before[j] != 0 else np.nan
+        rows.append(f"{n:<14}{before[j]:>16.5g}{after[j]:>16.5g}{ch:>9.1f}%")
+    rows.append(f"{'mean':<14}{np.mean(before):>16.5g}{np.mean(after):>16.5g}")
+    return "\n".join(rows)
+
+
+def run_stage(args, cfg, arm, settings, stage: tuning.Stage, controller: str, tag: str, label: str,
+              base, *, stop_after=None, extra_meta=None) -> dict:
+    """GA (+ optional refinement) on `stage`; writes <out>/<tag>.json. Returns a result dict."""
+    out = pathlib.Path(args.out)
+    ckpt = out / f"{tag}.ckpt.npz"
+    seeds = [stage.space.encode(np.stack([np.asarray(getattr(base, n)) for n in stage.space.names], -1))]
+    try:
+        res = tuning.run_ga(stage, settings, nj=arm.nj, seeds=seeds, ckpt=ckpt, resume=args.resume,
+                            progress=not args.no_progress, fingerprint_extra=f"{tag}:{controller}",
+                            stop_after=stop_after)
+    except (FileNotFoundError, ValueError) as exc:
+        fail(str(exc))
+    if res.generations_run < settings.ga.generations:
+        print(f"stopped after {res.generations_run} generations; checkpoint at {ckpt} (rerun with --resume)")
+        return {"stopped": True, "generations_run": res.generations_run}
+    genes = tuning.select(stage, res, start_genes=seeds[0])
+    refined = None
+    if settings.refine_steps > 0:
+        g2, l0, l1 = tuning.refine(stage, genes, settings, progress=not args.no_progress)
+        refined = {"loss_before": l0, "loss_after": l1, "steps": settings.refine_steps}
+        print(f"gradient refinement ({settings.refine_steps} steps, smooth surrogates): "
+              f"objective {l0:.5g} -> {l1:.5g}")
+        genes = g2
+    tuned = tuning.assemble(base, stage.space, stage.space.decode(jnp.asarray(genes)))
+    J_def = np.asarray(stage.evaluate(_one(base)))[0]
+    J_tun = np.asarray(stage.evaluate(_one(tuned)))[0]
+    ctrl = controllers.make(controller, arm)
+    try:
+        ctrl.check(jax.tree_util.tree_map(np.asarray, tuned))
+    except ValueError as exc:
+        fail(f"tuned gains failed their own check: {exc}")
+    print(f"{tag}: {settings.ga.population} x {settings.ga.generations} generations, "
+          f"{settings.n_scenarios} scenarios/candidate, {res.seconds:.1f}s, "
+          f"{res.evals_per_s:,.0f} candidate-evaluations/s")
+    print(summary_table(arm.joint_names, J_def, J_tun, label))
+    meta = {"config": cfg, "seed": settings.seed, "stage": tag, "generations": settings.ga.generations,
+            "population": settings.ga.population, "seconds": res.seconds, "evals_per_s": res.evals_per_s,
+            "tuned_fields": list(stage.space.names), **(extra_meta or {})}
+    objective = {"name": label, "per_joint": J_tun.tolist(), "default_per_joint": J_def.tolist(),
+                 "history_best": res.history.tolist(), "refinement": refined}
+    path = save_gains(out / f"{tag}.json", ctrl, jax.tree_util.tree_map(np.asarray, tuned), arm.joint_names,
+                      objective=objective, meta=meta)
+    print(f"wrote {path}")
+    return {"path": str(path), "J_default": J_def, "J_tuned": J_tun, "params": tuned, "result": res}
