@@ -48,6 +48,8 @@ class Arm:
     friction: str
     v_eps: float  # smooth-sign velocity scale [rad/s]
     path: str
+    fs: np.ndarray | None = None  # (nj,) Nm static friction above fc1 (Stribeck), None: off
+    vs: float = 0.02  # Stribeck velocity [rad/s]
 
     @property
     def nj(self) -> int:
@@ -132,8 +134,12 @@ def friction_torque(arm_or_mode, fc1, fc2, qvel, v_eps: float = 1e-3):
 
 
 def _coulomb(arm: Arm, qvel):
-    """Coulomb part of Eq. 28 and its slope d/d(dq) (0 for the exact sign)."""
+    """Coulomb part of Eq. 28 (plus Stribeck's static excess when arm.fs is set) and
+    its slope d/d(dq) for the implicit step (0 for the exact sign; the Stribeck decay
+    is left explicit so the implicit damping never turns negative)."""
     fc1 = jnp.asarray(arm.fc1, qvel.dtype)
+    if arm.fs is not None:
+        fc1 = fc1 + jnp.asarray(arm.fs, qvel.dtype) * jnp.exp(-(qvel / arm.vs) ** 2)
     if arm.friction == "none":
         return jnp.zeros_like(qvel), jnp.zeros_like(qvel)
     if arm.friction == "sign":
@@ -174,13 +180,14 @@ def c_physics_step(arm: Arm, data: mujoco.MjData, tau: np.ndarray, model: mujoco
     try:
         for _ in range(arm.n_substeps):
             v = data.qvel.copy()
+            fc1 = arm.fc1 if arm.fs is None else arm.fc1 + arm.fs * np.exp(-(v / arm.vs) ** 2)
             if arm.friction == "none":
                 f, slope = np.zeros_like(v), np.zeros_like(v)
             elif arm.friction == "sign":
-                f, slope = arm.fc1 * np.sign(v), np.zeros_like(v)
+                f, slope = fc1 * np.sign(v), np.zeros_like(v)
             else:
                 th = np.tanh(v / arm.v_eps)
-                f, slope = arm.fc1 * th, arm.fc1 / arm.v_eps * (1 - th * th)
+                f, slope = fc1 * th, fc1 / arm.v_eps * (1 - th * th)
             if arm.friction == "smooth":
                 m.dof_damping[:] = base + slope
             data.qfrc_applied[:] = tau - f + slope * v

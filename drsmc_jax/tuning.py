@@ -249,8 +249,9 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
 
 
 def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None, table: str | None = None,
-              smooth: bool = False) -> Stage:
-    """Tune `controller`'s law parameters (or the fields of [tune.bounds.<table>]) under J_e."""
+              smooth: bool = False, actuator=None) -> Stage:
+    """Tune `controller`'s law parameters (or the fields of [tune.bounds.<table>]) under J_e,
+    with `actuator` (default ideal; e.g. the learned actuation network) in the loop."""
     from drsmc_jax.config import default_gains
     ctrl = controllers.make(controller, arm)
     base = default_gains(cfg, ctrl, arm.nj) if base is None else base
@@ -259,7 +260,7 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     q0 = q0_from_config(cfg, arm)
     sensor = sensor_from_config(cfg)
     red = objectives.law_reducer(arm.dt, horizon, settings.law_w)
-    run = make_rollout(arm, ctrl, horizon, sensor=sensor, reducer=red)
+    run = make_rollout(arm, ctrl, horizon, sensor=sensor, reducer=red, actuator=actuator)
     # many candidates x scenarios: vmap over scenarios inside, candidates outside
     batched = jax.vmap(jax.vmap(run, in_axes=(None, 0)), in_axes=(0, None))
 
@@ -286,8 +287,8 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
         if controller in ("smc", "drsmc"):
             kw["switch_mode"] = "tanh"
         sctrl = controllers.make(controller, arm, **kw)
-        srun = jax.vmap(make_rollout(arm, sctrl, horizon, sensor=sensor, reducer=red, checkpoint=True),
-                        in_axes=(None, 0))
+        srun = jax.vmap(make_rollout(arm, sctrl, horizon, sensor=sensor, reducer=red, checkpoint=True,
+                                     actuator=actuator), in_axes=(None, 0))
     else:
         srun = None
 
