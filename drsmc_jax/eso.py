@@ -78,9 +78,11 @@ def discretise(p: ESOParams, h: float):
     z(h) = Phi z0 + Ga w0 + Gb (w1 - w0); u's slope is zero (held).
     """
     F, G = _continuous(p)
-    # Similarity T = diag(1, s, s^2), s ~ beta1, brings every entry of F to the
-    # order of the bandwidth (beta3 alone is w^3), so expm needs few squarings.
-    sc = jnp.maximum(jnp.abs(p.beta1), 1.0)
+    # Similarity T = diag(1, s, s^2) with s = max(b1, b2^1/2, b3^1/3) bounds every
+    # entry of T^-1 F T by s (b3 alone is w^3 for bandwidth gains), so expm needs
+    # few squarings and float32 keeps its accuracy for any gain set.
+    sc = jnp.maximum(jnp.maximum(jnp.abs(p.beta1), jnp.sqrt(jnp.abs(p.beta2))), jnp.cbrt(jnp.abs(p.beta3)))
+    sc = jnp.maximum(sc, 1.0)
     t = jnp.stack([jnp.ones_like(sc), sc, sc * sc], -1)  # (nj, 3)
     F = F * t[:, None, :] / t[:, :, None]
     G = G / t[:, :, None]

@@ -83,6 +83,7 @@ class TuneSettings:
     refine_scenarios: int
     refine_td_eps: float
     refine_phi_min: float
+    eval_chunk: int  # candidates per vectorised chunk (0: the whole local population)
     train: TrainDist
     eso_w: objectives.ESOWeights
     law_w: objectives.LawWeights
@@ -109,7 +110,7 @@ def settings_from_config(cfg: dict) -> TuneSettings:
             horizon_s=float(t["horizon_s"]), checkpoint_every=int(t["checkpoint_every"]),
             refine_steps=int(t["refine_steps"]), refine_lr=float(t["refine_lr"]),
             refine_scenarios=int(t["refine_scenarios"]), refine_td_eps=float(t["refine_td_eps"]),
-            refine_phi_min=float(t["refine_phi_min"]), train=train,
+            refine_phi_min=float(t["refine_phi_min"]), eval_chunk=int(t["eval_chunk"]), train=train,
             eso_w=objectives.ESOWeights(**{k: float(v) for k, v in t["eso_weights"].items()}),
             law_w=objectives.LawWeights(**{k: float(v) for k, v in t["law_weights"].items()}))
     except (TypeError, ValueError) as exc:
@@ -153,6 +154,32 @@ def _feasible(params):
     return None
 
 
+def chunked(score_fn, chunk: int):
+    """score_fn(genes (n, nj, d), data) -> (n, nj), applied in lax.map over chunks of
+    `chunk` candidates (0: all at once), which bounds memory for big populations."""
+    def run(genes, data):
+        n = genes.shape[0]
+        c = n if chunk <= 0 else min(chunk, n)
+        if n % c:
+            raise ValueError(f"{n} candidates per device do not split into chunks of {c} (tune.eval_chunk)")
+        if chunk <= 0:
+            return score_fn(genes, data)
+        out = jax.lax.map(lambda g: score_fn(g, data), genes.reshape((n // c, c) + genes.shape[1:]))
+        return out.reshape((n,) + out.shape[2:])
+    return run
+
+
+def distribute(score_fn, sharding):
+    """Run score_fn(genes, data) on each device's slice of the population (shard_map);
+    data is replicated. Without a sharding, plain jit."""
+    if sharding is None:
+        return jax.jit(score_fn)
+    from jax.sharding import PartitionSpec as P
+    f = jax.shard_map(score_fn, mesh=sharding.mesh, in_specs=(P("pop"), P()), out_specs=P("pop"),
+                      check_vma=False)
+    return jax.jit(f)
+
+
 # ---------------------------------------------------------------- stages
 class Stage(NamedTuple):
     name: str
@@ -172,7 +199,7 @@ def _excitation(arm, cfg, horizon):
     return jax.vmap(run, in_axes=(None, 0)), p
 
 
-def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None) -> Stage:
+def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None, sharding=None) -> Stage:
     """Tune (beta1, beta2, beta3[, b0]) of `controller`'s ESO under J (Eq. 25)."""
     if controller not in ("ladrc", "drsmc"):
         raise ConfigError(f"controller {controller!r} has no ESO to tune (use ladrc or drsmc)")
@@ -232,24 +259,32 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
         ok = _feasible(params)
         return jnp.where(ok, J, jnp.inf) if ok is not None else J
 
+    # The excitation data is computed in its own jit, apart from the candidates, so
+    # sharding the population cannot change how (and so how exactly) it is computed.
+    data_train = jax.jit(lambda key: data(key, settings.n_scenarios))
+    data_val = jax.jit(lambda key: data(key, settings.n_val_scenarios))
+    score_genes = distribute(chunked(lambda genes, d: score(assemble(base, space, space.decode(genes)), d),
+                                     settings.eval_chunk), sharding)
+    score_params = jax.jit(score)
+
     def fitness(genes, key):
-        return score(assemble(base, space, space.decode(genes)), data(key, settings.n_scenarios))
+        return score_genes(genes, data_train(key))
 
     val_key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), 10 ** 6)
 
     def evaluate(params, key=val_key):
-        return score(params, data(key, settings.n_val_scenarios))
+        return score_params(params, data_val(key))
 
     def loss(g, d):
         p = assemble(base, space, space.decode(g))
         return jnp.mean(jax.vmap(lambda dd: replay(p, dd))(d))
 
-    return Stage("eso", space, base, jax.jit(fitness), jax.jit(evaluate), loss,
+    return Stage("eso", space, base, fitness, evaluate, loss,
                  lambda key: data(key, settings.refine_scenarios))
 
 
 def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None, table: str | None = None,
-              smooth: bool = False, actuator=None) -> Stage:
+              smooth: bool = False, actuator=None, sharding=None) -> Stage:
     """Tune `controller`'s law parameters (or the fields of [tune.bounds.<table>]) under J_e,
     with `actuator` (default ideal; e.g. the learned actuation network) in the loop."""
     from drsmc_jax.config import default_gains
@@ -273,13 +308,19 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     def sample(key, S):
         return sample_scenarios(key, S, arm, q0, settings.train, settings.horizon_s)
 
+    sample_train = jax.jit(lambda key: sample(key, settings.n_scenarios))
+    sample_val = jax.jit(lambda key: sample(key, settings.n_val_scenarios))
+    score_genes = distribute(chunked(lambda genes, sc: score(assemble(base, space, space.decode(genes)), sc),
+                                     settings.eval_chunk), sharding)
+    score_params = jax.jit(score)
+
     def fitness(genes, key):
-        return score(assemble(base, space, space.decode(genes)), sample(key, settings.n_scenarios))
+        return score_genes(genes, sample_train(key))
 
     val_key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), 10 ** 6)
 
     def evaluate(params, key=val_key):
-        return score(params, sample(key, settings.n_val_scenarios))
+        return score_params(params, sample_val(key))
 
     # gradient refinement: smooth surrogates, checkpointed scan
     if smooth or settings.refine_steps > 0:
@@ -299,7 +340,7 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
         (J, _), _ = srun(p, sc)
         return jnp.mean(J)
 
-    return Stage("law", space, base, jax.jit(fitness), jax.jit(evaluate), loss,
+    return Stage("law", space, base, fitness, evaluate, loss,
                  lambda key: sample(key, settings.refine_scenarios))
 
 
@@ -334,11 +375,29 @@ def _save_npz_atomic(path: pathlib.Path, **arrays) -> None:
             os.unlink(tmp)
 
 
+def population_sharding(population: int, devices=None):
+    """NamedSharding of the population axis over `devices` (default: all, across hosts
+    after jax.distributed.initialize()), or None on one device. The population must
+    divide evenly."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+    devs = list(jax.devices() if devices is None else devices)
+    if len(devs) <= 1:
+        return None
+    if population % len(devs):
+        raise ValueError(f"population {population} does not divide over {len(devs)} devices")
+    return NamedSharding(Mesh(np.array(devs), ("pop",)), PartitionSpec("pop"))
+
+
 def run_ga(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pathlib.Path | None = None,
            resume: bool = False, progress: bool = True, fingerprint_extra: str = "",
-           stop_after: int | None = None) -> GAResult:
+           stop_after: int | None = None, sharding=None) -> GAResult:
     """Run the GA for settings.ga.generations, checkpointing every settings.checkpoint_every.
 
+    With a stage built with `sharding` (see population_sharding), the population
+    axis lives sharded over the devices and each device scores its slice. Scores
+    agree with one device to round-off (~1e-10 relative in float64, and the GA
+    makes the same choices); in float32 the max-type objectives can magnify
+    1-ulp differences of XLA's per-device code to ~1%.
     `stop_after` ends the run early after that many generations (to test resume)."""
     c = settings.ga
     d = len(stage.space.names)
@@ -356,6 +415,8 @@ def run_ga(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pat
                              "(search space, GA, seed, scenarios or horizon); refusing to resume")
         genes, start, history = jnp.asarray(z["genes"]), int(z["generation"]), list(z["history"])
         hall = list(z["hall"])
+    if sharding is not None:
+        genes = jax.device_put(genes, sharding)
     bar = None
     if progress:
         try:
@@ -380,6 +441,8 @@ def run_ga(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pat
         hall.append(np.asarray(ga.best_of(genes, fit)[0]))
         if g + 1 < c.generations:
             genes = step(k_ga, genes, fit, g)
+            if sharding is not None:
+                genes = jax.device_put(genes, sharding)
         if bar is not None:
             bar.set_postfix_str(f"best J mean {np.mean(best):.4g} (per joint {np.array2string(best, precision=3)})")
             bar.update(1)

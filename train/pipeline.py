@@ -24,9 +24,9 @@ def run_one(args, cfg, arm, settings, controller: str) -> dict:
     print(f"=== {controller} ===")
     base = tuning_cli.load_base(None, cfg, arm, controller)
     if controller in HAS_ESO:
-        st = tuning.eso_stage(arm, cfg, controller, settings, base)
+        st = tuning.eso_stage(arm, cfg, controller, settings, base, sharding=tuning_cli.SHARDING)
         base = tuning_cli.run_stage(args, cfg, arm, settings, st, controller, f"{controller}_eso", "J", base)["params"]
-    st = tuning.law_stage(arm, cfg, controller, settings, base)
+    st = tuning.law_stage(arm, cfg, controller, settings, base, sharding=tuning_cli.SHARDING)
     r = tuning_cli.run_stage(args, cfg, arm, settings, st, controller, f"{controller}_law", "J_e", base)
     base = r["params"]
     # joint fine-tune over the ESO and law parameters together, seeded with the result so far
@@ -36,7 +36,7 @@ def run_one(args, cfg, arm, settings, controller: str) -> dict:
     joint.update(bounds[controller])
     bounds[f"joint_{controller}"] = joint
     fine = dataclasses.replace(settings, ga=settings.ga._replace(generations=max(2, settings.ga.generations // 3)))
-    st = tuning.law_stage(arm, fcfg, controller, fine, base, table=f"joint_{controller}")
+    st = tuning.law_stage(arm, fcfg, controller, fine, base, table=f"joint_{controller}", sharding=tuning_cli.SHARDING)
     return tuning_cli.run_stage(args, fcfg, arm, fine, st, controller, controller, "J_e", base)
 
 

@@ -50,7 +50,7 @@ def main(argv=None):
     base = tuning_cli.load_base(None, cfg, arm, args.controller)
     tuned = {}
     for tag, act in (("ideal", None), ("mlp", mlp)):
-        st = tuning.law_stage(arm, cfg, args.controller, settings, base, actuator=act)
+        st = tuning.law_stage(arm, cfg, args.controller, settings, base, actuator=act, sharding=tuning_cli.SHARDING)
         r = tuning_cli.run_stage(args, cfg, arm, settings, st, args.controller, f"{args.controller}_{tag}",
                                  "J_e", base, extra_meta={"actuator": tag})
         tuned[tag] = r["params"]

@@ -26,7 +26,7 @@ def main(argv=None, stop_after=None):
         base_file = str(eso_file)
         print(f"using the tuned ESO from {eso_file}")
     base = tuning_cli.load_base(base_file, cfg, arm, args.controller)
-    stage = tuning.law_stage(arm, cfg, args.controller, settings, base)
+    stage = tuning.law_stage(arm, cfg, args.controller, settings, base, sharding=tuning_cli.SHARDING)
     return tuning_cli.run_stage(args, cfg, arm, settings, stage, args.controller, args.controller, "J_e", base,
                                 stop_after=stop_after, extra_meta={"base": base_file})
 

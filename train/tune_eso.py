@@ -19,7 +19,7 @@ def main(argv=None, stop_after=None):
     args = p.parse_args(argv)
     cfg, arm, settings = tuning_cli.setup(args)
     base = tuning_cli.load_base(args.base, cfg, arm, args.controller)
-    stage = tuning.eso_stage(arm, cfg, args.controller, settings, base)
+    stage = tuning.eso_stage(arm, cfg, args.controller, settings, base, sharding=tuning_cli.SHARDING)
     return tuning_cli.run_stage(args, cfg, arm, settings, stage, args.controller, f"{args.controller}_eso", "J",
                                 base, stop_after=stop_after)
 

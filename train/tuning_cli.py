@@ -21,16 +21,29 @@ def parser(description: str, controllers_allowed) -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/tune", help="folder for gains JSON, checkpoints and summaries")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--distributed", action="store_true",
+                   help="call jax.distributed.initialize() first (multi-host; coordinator from the environment)")
     return p
 
 
+SHARDING = None  # population sharding over all devices, set by setup()
+
+
 def setup(args):
+    """Config, arm and settings; with several devices (or hosts, --distributed) the
+    population is sharded over all of them."""
+    global SHARDING
+    if getattr(args, "distributed", False):
+        jax.distributed.initialize()
     try:
         cfg = cfglib.load_config(args.config, args.set)
         arm = cfglib.arm_from_config(cfg)
         settings = tuning.settings_from_config(cfg)
+        SHARDING = tuning.population_sharding(settings.ga.population)
     except (cfglib.ConfigError, FileNotFoundError, ValueError) as exc:
         fail(str(exc))
+    if SHARDING is not None:
+        print(f"population sharded over {len(SHARDING.device_set)} devices")
     return cfg, arm, settings
 
 
@@ -67,7 +80,7 @@ def run_stage(args, cfg, arm, settings, stage: tuning.Stage, controller: str, ta
     try:
         res = tuning.run_ga(stage, settings, nj=arm.nj, seeds=seeds, ckpt=ckpt, resume=args.resume,
                             progress=not args.no_progress, fingerprint_extra=f"{tag}:{controller}",
-                            stop_after=stop_after)
+                            stop_after=stop_after, sharding=SHARDING)
     except (FileNotFoundError, ValueError) as exc:
         fail(str(exc))
     if res.generations_run < settings.ga.generations:
