@@ -10,9 +10,7 @@ inputs, `y_mean`, `y_std`), `history`, `rate_hz`, `joint_names`, `meta` (JSON).
 from __future__ import annotations
 
 import json
-import os
 import pathlib
-import tempfile
 from typing import NamedTuple
 
 import flax.linen as nn
@@ -22,6 +20,7 @@ import numpy as np
 from flax import traverse_util
 
 from drsmc_jax.actuator import Actuator
+from drsmc_jax.io_util import save_npz_atomic
 
 HISTORY = 10
 HIDDEN = (16, 16, 16, 16)
@@ -89,22 +88,12 @@ def mlp_actuator(net: ActuationNet, rated_torque) -> Actuator:
 
 
 def save(path, net: ActuationNet, meta: dict | None = None) -> pathlib.Path:
-    p = pathlib.Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
     flat = {"p/" + "/".join(k): np.asarray(v) for k, v in traverse_util.flatten_dict(net.params).items()}
     arrays = dict(flat, x_mean=np.asarray(net.norm.x_mean), x_std=np.asarray(net.norm.x_std),
                   y_mean=np.asarray(net.norm.y_mean), y_std=np.asarray(net.norm.y_std),
                   history=np.asarray(net.history), rate_hz=np.asarray(net.rate_hz),
                   joint_names=np.asarray(net.joint_names), meta=np.asarray(json.dumps(meta or {})))
-    fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp.npz", dir=p.parent)
-    os.close(fd)
-    try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, p)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return p
+    return save_npz_atomic(path, **arrays)
 
 
 def load(path, n_joints: int | None = None) -> ActuationNet:

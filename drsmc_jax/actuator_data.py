@@ -117,12 +117,10 @@ def read_log(path, *, rate_hz: float | None = None, expect_rate: float | None = 
 
 def save_log(path, log: Log, q=None) -> pathlib.Path:
     import json
-    p = pathlib.Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
+    from drsmc_jax.io_util import save_npz_atomic
     extra = {} if q is None else {"q": q}
-    np.savez(p, tau_cmd=log.tau_cmd, qvel=log.qvel, tau=log.tau, rate_hz=np.asarray(log.rate_hz),
-             joint_names=np.asarray(log.joint_names), units=np.asarray(json.dumps(UNITS)), **extra)
-    return p
+    return save_npz_atomic(path, tau_cmd=log.tau_cmd, qvel=log.qvel, tau=log.tau, rate_hz=np.asarray(log.rate_hz),
+                           joint_names=np.asarray(log.joint_names), units=np.asarray(json.dumps(UNITS)), **extra)
 
 
 # ---------------------------------------------------------------- training

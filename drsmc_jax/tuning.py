@@ -19,9 +19,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import pathlib
-import tempfile
 import time
 from typing import Callable, NamedTuple
 
@@ -32,6 +30,7 @@ import optax
 
 from drsmc_jax import controllers, eso as eso_lib, ga, objectives, signals
 from drsmc_jax.config import ConfigError, q0_from_config, sensor_from_config
+from drsmc_jax.io_util import save_npz_atomic
 from drsmc_jax.loop import Scenario, make_rollout
 from drsmc_jax.nominal import make_nominal
 
@@ -363,18 +362,6 @@ def _fingerprint(stage: Stage, settings: TuneSettings, extra: str) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def _save_npz_atomic(path: pathlib.Path, **arrays) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp.npz", dir=path.parent)
-    os.close(fd)
-    try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def population_sharding(population: int, devices=None):
     """NamedSharding of the population axis over `devices` (default: all, across hosts
     after jax.distributed.initialize()), or None on one device. The population must
@@ -448,7 +435,7 @@ def run_ga(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pat
             bar.update(1)
         done = g + 1
         if ckpt is not None and (done % settings.checkpoint_every == 0 or done == c.generations):
-            _save_npz_atomic(ckpt, genes=np.asarray(genes), generation=done, history=np.asarray(history),
+            save_npz_atomic(ckpt, genes=np.asarray(genes), generation=done, history=np.asarray(history),
                              hall=np.asarray(hall), fingerprint=fp, last_fitness=np.asarray(fit))
         if stop_after is not None and done >= stop_after:
             break
