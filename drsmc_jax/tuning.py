@@ -179,6 +179,26 @@ def distribute(score_fn, sharding):
     return jax.jit(f)
 
 
+def _scorers(draw, score, base, space: ga.Space, settings: TuneSettings, sharding):
+    """fitness(genes, key) on n_scenarios drawn from key, and evaluate(params) on the
+    fixed validation draw. The draw runs in its own jit, apart from the candidates,
+    so sharding the population cannot change how it is computed."""
+    draw_train = jax.jit(lambda key: draw(key, settings.n_scenarios))
+    draw_val = jax.jit(lambda key: draw(key, settings.n_val_scenarios))
+    score_genes = distribute(chunked(lambda genes, d: score(assemble(base, space, space.decode(genes)), d),
+                                     settings.eval_chunk), sharding)
+    score_params = jax.jit(score)
+    val_key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), 10 ** 6)
+
+    def fitness(genes, key):
+        return score_genes(genes, draw_train(key))
+
+    def evaluate(params, key=val_key):
+        return score_params(params, draw_val(key))
+
+    return fitness, evaluate
+
+
 # ---------------------------------------------------------------- stages
 class Stage(NamedTuple):
     name: str
@@ -258,21 +278,7 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
         ok = _feasible(params)
         return jnp.where(ok, J, jnp.inf) if ok is not None else J
 
-    # The excitation data is computed in its own jit, apart from the candidates, so
-    # sharding the population cannot change how (and so how exactly) it is computed.
-    data_train = jax.jit(lambda key: data(key, settings.n_scenarios))
-    data_val = jax.jit(lambda key: data(key, settings.n_val_scenarios))
-    score_genes = distribute(chunked(lambda genes, d: score(assemble(base, space, space.decode(genes)), d),
-                                     settings.eval_chunk), sharding)
-    score_params = jax.jit(score)
-
-    def fitness(genes, key):
-        return score_genes(genes, data_train(key))
-
-    val_key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), 10 ** 6)
-
-    def evaluate(params, key=val_key):
-        return score_params(params, data_val(key))
+    fitness, evaluate = _scorers(data, score, base, space, settings, sharding)
 
     def loss(g, d):
         p = assemble(base, space, space.decode(g))
@@ -307,19 +313,7 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     def sample(key, S):
         return sample_scenarios(key, S, arm, q0, settings.train, settings.horizon_s)
 
-    sample_train = jax.jit(lambda key: sample(key, settings.n_scenarios))
-    sample_val = jax.jit(lambda key: sample(key, settings.n_val_scenarios))
-    score_genes = distribute(chunked(lambda genes, sc: score(assemble(base, space, space.decode(genes)), sc),
-                                     settings.eval_chunk), sharding)
-    score_params = jax.jit(score)
-
-    def fitness(genes, key):
-        return score_genes(genes, sample_train(key))
-
-    val_key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), 10 ** 6)
-
-    def evaluate(params, key=val_key):
-        return score_params(params, sample_val(key))
+    fitness, evaluate = _scorers(sample, score, base, space, settings, sharding)
 
     # gradient refinement: smooth surrogates, checkpointed scan
     if smooth or settings.refine_steps > 0:
