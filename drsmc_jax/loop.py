@@ -95,7 +95,7 @@ def make_rollout(arm: Arm, controller: Controller, horizon: int, *,
                  sensor: SensorConfig = SensorConfig(), actuator: actuator_lib.Actuator | None = None,
                  record: Sequence[str] = ALL_FIELDS, q_bound: float = 2 * np.pi,
                  dq_bound: float = 50.0, mjx_model=None, reducer: Reducer | None = None,
-                 checkpoint: bool = False):
+                 checkpoint: bool = False, unroll: int = 1):
     """Build `run(params, scenario) -> Trace` for `horizon` control steps.
 
     q_bound: max |q - q0| [rad]; dq_bound: max |dq| [rad/s]; beyond either, or
@@ -103,6 +103,7 @@ def make_rollout(arm: Arm, controller: Controller, horizon: int, *,
     With `reducer`, `run` returns (reducer.finalize(acc), diverged) instead.
     `checkpoint` wraps the scan body in jax.checkpoint (reverse mode through
     long horizons stores one carry per step instead of every intermediate).
+    `unroll` is passed to lax.scan (steps per loop iteration; 1 = a plain loop).
     """
     unknown = set(record) - set(ALL_FIELDS)
     if unknown:
@@ -124,7 +125,7 @@ def make_rollout(arm: Arm, controller: Controller, horizon: int, *,
                 return (inner, reducer.update(acc, rec, k)), None
         if checkpoint:
             body = jax.checkpoint(body)
-        carry, out = jax.lax.scan(body, carry0, jnp.arange(horizon))
+        carry, out = jax.lax.scan(body, carry0, jnp.arange(horizon), unroll=unroll)
         if reducer is not None:
             (inner, acc) = carry
             return reducer.finalize(acc), inner[-1]

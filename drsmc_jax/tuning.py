@@ -86,6 +86,7 @@ class TuneSettings:
     train: TrainDist
     eso_w: objectives.ESOWeights
     law_w: objectives.LawWeights
+    unroll: int = 1  # lax.scan unroll of the rollouts (steps per loop iteration)
 
 
 def settings_from_config(cfg: dict) -> TuneSettings:
@@ -111,11 +112,12 @@ def settings_from_config(cfg: dict) -> TuneSettings:
             refine_scenarios=int(t["refine_scenarios"]), refine_td_eps=float(t["refine_td_eps"]),
             refine_phi_min=float(t["refine_phi_min"]), eval_chunk=int(t["eval_chunk"]), train=train,
             eso_w=objectives.ESOWeights(**{k: float(v) for k, v in t["eso_weights"].items()}),
-            law_w=objectives.LawWeights(**{k: float(v) for k, v in t["law_weights"].items()}))
+            law_w=objectives.LawWeights(**{k: float(v) for k, v in t["law_weights"].items()}),
+            unroll=int(t.get("unroll", 1)))
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"config [tune]: {exc}") from exc
-    if s.n_scenarios < 1 or s.n_val_scenarios < 1 or s.horizon_s <= 0:
-        raise ConfigError("config [tune]: n_scenarios, n_val_scenarios >= 1 and horizon_s > 0 required")
+    if s.n_scenarios < 1 or s.n_val_scenarios < 1 or s.horizon_s <= 0 or s.unroll < 1:
+        raise ConfigError("config [tune]: n_scenarios, n_val_scenarios, unroll >= 1 and horizon_s > 0 required")
     return s
 
 
@@ -210,11 +212,12 @@ class Stage(NamedTuple):
     sample: Callable  # key -> scenarios for refinement
 
 
-def _excitation(arm, cfg, horizon):
+def _excitation(arm, cfg, horizon, unroll=1):
     pid = controllers.make("pid", arm)
     from drsmc_jax.config import default_gains
     p = default_gains(cfg, pid, arm.nj)
-    run = make_rollout(arm, pid, horizon, sensor=sensor_from_config(cfg), record=("q", "dq", "q_meas", "tau"))
+    run = make_rollout(arm, pid, horizon, sensor=sensor_from_config(cfg), record=("q", "dq", "q_meas", "tau"),
+                       unroll=unroll)
     return jax.vmap(run, in_axes=(None, 0)), p
 
 
@@ -227,7 +230,7 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     base = default_gains(cfg, ctrl, arm.nj) if base is None else base
     space = space_for(cfg, f"eso_{controller}", ctrl.params_type, arm.nj)
     horizon = int(round(settings.horizon_s / arm.dt))
-    excite, pid_p = _excitation(arm, cfg, horizon)
+    excite, pid_p = _excitation(arm, cfg, horizon, settings.unroll)
     q0 = q0_from_config(cfg, arm)
     dt = arm.dt
     w = settings.eso_w
@@ -267,7 +270,7 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
             return (s, j1, j2), None
 
         z0 = jnp.zeros(arm.nj, d["y"].dtype)
-        (s, j1, j2), _ = jax.lax.scan(body, (st, z0, z0), jnp.arange(T))
+        (s, j1, j2), _ = jax.lax.scan(body, (st, z0, z0), jnp.arange(T), unroll=settings.unroll)
         J = w.l1 * j1 * dt / (T * dt) + w.l2 * j2
         return jnp.where(jnp.isfinite(J), J, jnp.inf)
 
@@ -300,7 +303,7 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     q0 = q0_from_config(cfg, arm)
     sensor = sensor_from_config(cfg)
     red = objectives.law_reducer(arm.dt, horizon, settings.law_w)
-    run = make_rollout(arm, ctrl, horizon, sensor=sensor, reducer=red, actuator=actuator)
+    run = make_rollout(arm, ctrl, horizon, sensor=sensor, reducer=red, actuator=actuator, unroll=settings.unroll)
     # many candidates x scenarios: vmap over scenarios inside, candidates outside
     batched = jax.vmap(jax.vmap(run, in_axes=(None, 0)), in_axes=(0, None))
 
@@ -322,7 +325,7 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
             kw["switch_mode"] = "tanh"
         sctrl = controllers.make(controller, arm, **kw)
         srun = jax.vmap(make_rollout(arm, sctrl, horizon, sensor=sensor, reducer=red, checkpoint=True,
-                                     actuator=actuator), in_axes=(None, 0))
+                                     actuator=actuator, unroll=settings.unroll), in_axes=(None, 0))
     else:
         srun = None
 

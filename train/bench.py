@@ -2,18 +2,29 @@
 
     python -m train.bench [--batches 64,256,1024,4096] [--horizon 1000] [--controller pid|all]
     python -m train.bench --ga --skip-loop --controller drsmc [--config configs/paper.toml]
+    python -m train.bench --grad --skip-loop --controller drsmc --batches 1600 --horizon 2000 \
+        [--config configs/paper.toml]
+    python -m train.bench --unroll 1,4 --batches 400,1600   # lax.scan unroll side by side
 
 Steps/s counts control steps x batch elements (one control step = n_substeps
 physics steps; default 1). MuJoCo C is measured in the same process on the
 same host: mj_step through mujoco.rollout with one thread, and with one thread
 per core, applying torques through qfrc_applied (no controller, no friction
 model: a lower bound on the work the closed loop does).
+
+Each closed-loop row also gives the kernels XLA launches per control step (the
+non-trivial instructions of the scan's loop body, from the compiled HLO) and
+the executable's temporary buffer size; --grad times jax.value_and_grad of the
+law stage's own smooth, checkpointed refinement loss (tuning.law_stage(...).loss,
+summed over a population of batch / n_scenarios candidates) beside its forward.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
+import re
 import time
 
 import drsmc_jax  # noqa: F401  (sets the CPU XLA flag before JAX starts)
@@ -29,8 +40,87 @@ from drsmc_jax.loop import Scenario, make_rollout
 from train.common import base_parser
 
 
-def bench_closed_loop(arm, ctrl, params, q0, batch: int, horizon: int, sensor, repeats: int = 3, actuator=None):
-    run = make_rollout(arm, ctrl, horizon, sensor=sensor, record=("q",), actuator=actuator)
+_TRIVIAL = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast", "after-all", "partition-id",
+            "replica-id", "opt-barrier", "add-dependency"}
+
+
+def _computations(hlo: str) -> dict:
+    """{computation name: [(opcode, line)]} of an HLO module's text."""
+    comps, cur = {}, None
+    for line in hlo.splitlines():
+        if not line.startswith((" ", "\t")) and line.rstrip().endswith("{"):
+            m = re.match(r"(?:ENTRY )?%?([\w.\-]+)", line)
+            cur = m.group(1) if m else None
+            comps[cur] = []
+        elif cur is not None and " = " in line:
+            rhs = line.split(" = ", 1)[1]
+            # the opcode is the word right before the first '(' that follows the result shape
+            m = re.search(r"(?:^|[\s}\]])([a-z][a-z0-9\-]*)\(", rhs)
+            if m:
+                comps[cur].append((m.group(1), line))
+    return comps
+
+
+def loop_kernels(hlo: str, horizon: int):
+    """Kernel-launching instructions per control step: those of the while body whose known
+    trip count is `horizon` (divided by the scan's unroll), counting into called (non-fused)
+    computations and nested loops. Returns (kernels per step, {opcode: count}) or (None, {})."""
+    comps = _computations(hlo)
+    body, trips = None, None
+    for ops in comps.values():
+        for op, line in ops:
+            if op == "while":
+                m = re.search(r'known_trip_count"?\s*[:=]\s*\{\s*"?n"?\s*[:=]\s*"?(\d+)', line)
+                b = re.search(r"body=%?([\w.\-]+)", line)
+                if m and b and horizon % int(m.group(1)) == 0 and (trips is None or int(m.group(1)) > trips):
+                    body, trips = b.group(1), int(m.group(1))
+    if body is None:
+        return None, {}
+    counts: dict = {}
+
+    def walk(name, mult, depth=0):
+        for op, line in comps.get(name, []):
+            if op in _TRIVIAL:
+                continue
+            if op in ("while", "call", "conditional") and depth < 8:
+                n = 1
+                if op == "while":
+                    m = re.search(r'known_trip_count"?\s*[:=]\s*\{\s*"?n"?\s*[:=]\s*"?(\d+)', line)
+                    n = int(m.group(1)) if m else 1
+                for sub in re.findall(r"(?:body|to_apply|branch_computations=\{|true_computation|"
+                                      r"false_computation)=?%?([\w.\-]+)", line):
+                    walk(sub, mult * n, depth + 1)
+                if op != "call":
+                    counts[op] = counts.get(op, 0) + mult
+                continue
+            counts[op] = counts.get(op, 0) + mult
+
+    walk(body, 1)
+    per_iter = sum(counts.values())
+    return per_iter * trips / horizon, counts
+
+
+def _peak_bytes():
+    try:
+        return int(jax.devices()[0].memory_stats().get("peak_bytes_in_use", 0)) or None
+    except Exception:  # noqa: BLE001  (CPU or an old plugin: no stats)
+        return None
+
+
+def _temp_bytes(compiled):
+    try:
+        return int(compiled.memory_analysis().temp_size_in_bytes)
+    except Exception:  # noqa: BLE001
+        return None
+
+
+def _mb(b):
+    return float("nan") if b is None else b / 2 ** 20
+
+
+def bench_closed_loop(arm, ctrl, params, q0, batch: int, horizon: int, sensor, repeats: int = 3, actuator=None,
+                      unroll: int = 1, detail: dict | None = None):
+    run = make_rollout(arm, ctrl, horizon, sensor=sensor, record=("q",), actuator=actuator, unroll=unroll)
     f = jax.jit(jax.vmap(run, in_axes=(None, 0)))
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
     refs = signals.random_references(jax.random.PRNGKey(1), batch, arm.nj)
@@ -48,6 +138,13 @@ def bench_closed_loop(arm, ctrl, params, q0, batch: int, horizon: int, sensor, r
         out = jax.block_until_ready(compiled(params, sc))
         times.append(time.perf_counter() - t0)
     n_div = int(np.sum(np.asarray(out.diverged)))
+    if detail is not None:
+        try:
+            k, ops = loop_kernels(compiled.as_text(), horizon)
+        except Exception:  # noqa: BLE001  (diagnostic only)
+            k, ops = None, {}
+        detail.update(kernels_per_step=k, loop_ops=ops, temp_bytes=_temp_bytes(compiled),
+                      seconds=float(np.median(times)), spread=[float(min(times)), float(max(times))])
     return batch * horizon / float(np.median(times)), compile_s, n_div
 
 
@@ -69,11 +166,13 @@ def bench_mujoco_c(arm, nthread: int, batch: int, nstep: int, q0) -> float:
     return batch * nstep * arm.n_substeps / (time.perf_counter() - t0) / arm.n_substeps
 
 
-def bench_ga(arm, cfg, name: str, repeats: int = 3) -> dict:
+def bench_ga(arm, cfg, name: str, repeats: int = 3, unroll: int | None = None) -> dict:
     """Seconds per GA generation (fitness of the whole population plus the GA step) of
     the ESO and law stages at the config's budget, after compilation."""
     from drsmc_jax import ga, tuning
     settings = tuning.settings_from_config(cfg)
+    if unroll is not None:
+        settings = dataclasses.replace(settings, unroll=unroll)
     stages = []
     if name in ("ladrc", "drsmc"):
         stages.append(("eso", tuning.eso_stage(arm, cfg, name, settings)))
@@ -103,6 +202,49 @@ def bench_ga(arm, cfg, name: str, repeats: int = 3) -> dict:
     return out
 
 
+def bench_grad(arm, cfg, name: str, batch: int, horizon: int, repeats: int = 3) -> dict:
+    """Forward and jax.value_and_grad of the law stage's smooth, checkpointed loss
+    (tuning.law_stage(..., smooth=True).loss: J_e of tanh/fhan-smoothed laws) summed
+    over P = batch // n_scenarios candidates on n_scenarios scenarios, w.r.t. the
+    candidates' genes (P, nj, d)."""
+    from drsmc_jax import ga, tuning
+    settings = tuning.settings_from_config(cfg)
+    settings = dataclasses.replace(settings, horizon_s=horizon * arm.dt)
+    S = settings.n_scenarios
+    P = max(1, batch // S)
+    st = tuning.law_stage(arm, cfg, name, settings, smooth=True)
+    genes = ga.init_population(jax.random.PRNGKey(0), P, arm.nj, len(st.space.names))
+    q0 = cfglib.q0_from_config(cfg, arm)
+    sc = tuning.sample_scenarios(jax.random.PRNGKey(1), S, arm, q0, settings.train, settings.horizon_s)
+
+    def total(g, s):
+        return jnp.sum(jax.vmap(st.loss, in_axes=(0, None))(g, s))
+
+    out = {"controller": name, "batch": P * S, "population": P, "scenarios": S, "horizon": horizon}
+    for tag, fn in (("forward", total), ("grad", jax.value_and_grad(total))):
+        f = jax.jit(fn)
+        t0 = time.perf_counter()
+        compiled = f.lower(genes, sc).compile()
+        compile_s = time.perf_counter() - t0
+        res = jax.block_until_ready(compiled(genes, sc))
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            res = jax.block_until_ready(compiled(genes, sc))
+            times.append(time.perf_counter() - t0)
+        sec = float(np.median(times))
+        val = res[0] if tag == "grad" else res
+        r = {"seconds": sec, "steps_per_s": P * S * horizon / sec, "compile_s": compile_s,
+             "temp_bytes": _temp_bytes(compiled), "peak_bytes_in_use": _peak_bytes(),
+             "loss": float(val)}
+        if tag == "grad":
+            g = np.asarray(res[1])
+            r["grad_finite"] = bool(np.all(np.isfinite(g)))
+            r["grad_norm"] = float(np.linalg.norm(g[np.isfinite(g)]))
+        out[tag] = r
+    return out
+
+
 def main(argv=None):
     p = base_parser(__doc__)
     p.add_argument("--batches", default="64,256,1024,4096")
@@ -116,6 +258,10 @@ def main(argv=None):
     p.add_argument("--actuator", default="ideal", help="comma list: ideal, mlp (the actuation network in the loop)")
     p.add_argument("--net", default=None, help="actuation network weights for 'mlp' (default: random weights, "
                    "same cost)")
+    p.add_argument("--unroll", default="1", help="comma list of lax.scan unroll factors for the closed-loop "
+                   "table (the first also for --ga)")
+    p.add_argument("--grad", action="store_true",
+                   help="time forward vs jax.value_and_grad of the smooth law loss at each --batches, --horizon")
     args = p.parse_args(argv)
     cfg = cfglib.load_config(args.config, args.set)
     arm = cfglib.arm_from_config(cfg)
@@ -123,6 +269,7 @@ def main(argv=None):
     sensor = cfglib.sensor_from_config(cfg)
     names = controllers.names() if args.controller == "all" else args.controller.split(",")
     batches = [int(b) for b in args.batches.split(",")]
+    unrolls = [int(u) for u in args.unroll.split(",")]
     dev = jax.devices()[0]
     print(f"device: {dev.platform} ({dev.device_kind}), jax {jax.__version__}, mujoco {mujoco.__version__}, "
           f"dtype {jnp.zeros(0).dtype}, host {platform.node()} with {os.cpu_count()} cores")
@@ -136,7 +283,8 @@ def main(argv=None):
     results["mujoco_c"] = {"single_thread": c1, "all_cores": call, "threads": ncores}
     print(f"MuJoCo C plant-only (mujoco.rollout): 1 thread {c1:,.0f} steps/s; {ncores} threads {call:,.0f} steps/s")
     if not args.skip_loop:
-        print(f"{'controller':<10}{'batch':>8}{'steps/s':>16}{'vs C 1-thread':>15}{'vs C all':>10}{'compile [s]':>13}{'diverged':>10}")
+        print(f"{'controller':<10}{'batch':>8}{'unroll':>7}{'steps/s':>16}{'vs C 1-thread':>15}{'vs C all':>10}"
+              f"{'compile [s]':>13}{'diverged':>10}{'us/step':>9}{'kernels/step':>14}{'temp [MiB]':>12}")
     acts = {}
     for a in args.actuator.split(","):
         if a == "ideal":
@@ -158,11 +306,16 @@ def main(argv=None):
         for aname, act in acts.items():
             label = name if aname == "ideal" else f"{name}+{aname}"
             for b in batches:
-                sps, comp, ndiv = bench_closed_loop(arm, ctrl, params, q0, b, args.horizon, sensor, actuator=act)
-                results["closed_loop"].append({"controller": name, "actuator": aname, "batch": b,
-                                               "steps_per_s": sps, "compile_s": comp, "diverged": ndiv})
-                print(f"{label:<10}{b:>8}{sps:>16,.0f}{sps / c1:>14.2f}x{sps / call:>9.2f}x{comp:>13.1f}{ndiv:>10}",
-                      flush=True)
+                for u in unrolls:
+                    det: dict = {}
+                    sps, comp, ndiv = bench_closed_loop(arm, ctrl, params, q0, b, args.horizon, sensor,
+                                                        actuator=act, unroll=u, detail=det)
+                    results["closed_loop"].append({"controller": name, "actuator": aname, "batch": b, "unroll": u,
+                                                   "steps_per_s": sps, "compile_s": comp, "diverged": ndiv, **det})
+                    k = det.get("kernels_per_step")
+                    print(f"{label:<10}{b:>8}{u:>7}{sps:>16,.0f}{sps / c1:>14.2f}x{sps / call:>9.2f}x{comp:>13.1f}"
+                          f"{ndiv:>10}{b / sps * 1e6:>9.1f}{'' if k is None else f'{k:.0f}':>14}"
+                          f"{_mb(det.get('temp_bytes')):>12.1f}", flush=True)
     if args.ga:
         t = cfg["tune"]
         T = int(round(float(t["horizon_s"]) / arm.dt))
@@ -171,7 +324,7 @@ def main(argv=None):
         print(f"{'controller':<10}{'stage':>6}{'s/generation':>14}{'candidate-evals/s':>19}{'steps/s':>14}{'compile [s]':>13}")
         results["ga"] = {}
         for name in names:
-            r = bench_ga(arm, cfg, name)
+            r = bench_ga(arm, cfg, name, unroll=unrolls[0])
             results["ga"][name] = r
             for tag in ("eso", "law"):
                 if tag in r:
@@ -180,6 +333,27 @@ def main(argv=None):
                           f"{v['candidate_evals_per_s'] * T:>14,.0f}{v['compile_s']:>13.1f}", flush=True)
             print(f"{name:<10} estimated pipeline time (ESO + law + fine-tune, {t['generations']} generations): "
                   f"{r['pipeline_estimate_s']:.0f} s")
+    if args.grad:
+        print(f"gradient through the rollout ({args.horizon} steps, jax.checkpoint on the scan body), "
+              f"smooth law loss of tuning.law_stage:")
+        print(f"{'controller':<10}{'batch':>7}{'P x S':>10}{'mode':>9}{'steps/s':>14}{'seconds':>10}"
+              f"{'compile [s]':>13}{'temp [MiB]':>12}{'peak [MiB]':>12}")
+        results["grad"] = []
+        for name in names:
+            for b in batches:
+                r = bench_grad(arm, cfg, name, b, args.horizon)
+                results["grad"].append(r)
+                for tag in ("forward", "grad"):
+                    v = r[tag]
+                    print(f"{name:<10}{r['batch']:>7}{r['population']:>6} x {r['scenarios']:<1}{tag:>9}"
+                          f"{v['steps_per_s']:>14,.0f}{v['seconds']:>10.3f}{v['compile_s']:>13.1f}"
+                          f"{_mb(v['temp_bytes']):>12.1f}{_mb(v['peak_bytes_in_use']):>12.1f}", flush=True)
+                print(f"{name:<10} grad/forward time {r['grad']['seconds'] / r['forward']['seconds']:.2f}x, "
+                      f"grad finite: {r['grad']['grad_finite']}, |grad| {r['grad']['grad_norm']:.3g}")
+    pk = _peak_bytes()
+    results["peak_bytes_in_use"] = pk
+    if pk is not None:
+        print(f"device peak_bytes_in_use over the process: {pk / 2 ** 20:,.1f} MiB")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=1)
