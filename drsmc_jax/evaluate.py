@@ -26,6 +26,7 @@ def scenario_metrics(trace, sc_cfg: dict, dt: float) -> dict:
     if frac > 0 or float(sc_cfg.get("dist_const", 0.0)) != 0:
         f = float(sc_cfg.get("dist_freq", 4.0))
         cycle = 1.0 / f if f > 0 else 1.0 / float(sc_cfg.get("freq", 1.0))
+        cycle = float(sc_cfg.get("metric_cycle_s", cycle))  # window of M_p-p / M_a, if set
         out.update(metrics.disturbance_metrics(e, dt, float(sc_cfg.get("dist_t1", 0.5)), cycle))
     out = metrics.to_numpy(out)
     out["diverged"] = np.asarray(trace.diverged)

@@ -27,18 +27,43 @@ from train import tuning_cli
 from train.common import fail
 
 
-def square_metrics(arm, plant, ctrl, params, actuator, cfg) -> dict:
+def square_run(arm, plant, ctrl, params, actuator, cfg):
     sc, T = cfglib.scenario_from_config(cfg, "square", arm)
     run = jax.jit(make_rollout(plant, ctrl, T, sensor=cfglib.sensor_from_config(cfg), actuator=actuator,
                                record=("q", "q_ref", "tau")))
-    m = evaluate.scenario_metrics(run(params, sc), cfg["scenario"]["square"], arm.dt)
+    tr = run(params, sc)
+    m = evaluate.scenario_metrics(tr, cfg["scenario"]["square"], arm.dt)
     return {k: float(np.mean(evaluate.display_value(k, m[k]))) for k in ("rise_time", "settling_time", "overshoot", "ess")} | {
-        "diverged": bool(m["diverged"])}
+        "diverged": bool(m["diverged"])}, tr
+
+
+def plot_transfer(path, traces: dict, dt: float, joint_names) -> None:
+    """Fig. 4 style: one joint's square-wave response per gain set, simulation vs twin."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    j = 1  # the shoulder carries the most gravity load
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
+    for ax, tag in zip(axes, ("ideal", "mlp")):
+        for where, ls in (("sim", "-"), ("twin", "-")):
+            tr = traces[tag][where]
+            t = np.arange(np.asarray(tr.q).shape[0]) * dt
+            ax.plot(t, np.rad2deg(np.asarray(tr.q)[:, j]), ls, lw=1.2, label=where)
+        ax.plot(t, np.rad2deg(np.asarray(tr.q_ref)[:, j]), "k--", lw=0.8, label="reference")
+        ax.set_title(f"tuned with the {'ideal actuator' if tag == 'ideal' else 'actuation network'}")
+        ax.set_xlabel("time [s]")
+    axes[0].set_ylabel(f"{joint_names[j]} angle [deg]")
+    axes[0].legend(fontsize=8)
+    fig.suptitle("Transfer to the hardware twin (cf. Fig. 4)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def main(argv=None):
     p = tuning_cli.parser(__doc__, controllers.names())
     p.add_argument("--net", default="runs/actuator/net.npz", help="trained actuation network")
+    p.add_argument("--plot", default=None, help="PNG path for the Fig. 4 style plot")
     p.set_defaults(out="runs/transfer")
     args = p.parse_args(argv)
     cfg, arm, settings = tuning_cli.setup(args)
@@ -56,11 +81,12 @@ def main(argv=None):
         tuned[tag] = r["params"]
     ctrl = controllers.make(args.controller, arm)
     tw = twin_arm(arm)
-    rows = {}
+    rows, traces = {}, {}
     for tag in ("ideal", "mlp"):
         sim_act = ideal(arm.rated_torque) if tag == "ideal" else mlp
-        rows[tag] = {"sim": square_metrics(arm, arm, ctrl, tuned[tag], sim_act, cfg),
-                     "twin": square_metrics(arm, tw, ctrl, tuned[tag], twin_actuator(arm), cfg)}
+        (ms, ts), (mt, tt) = (square_run(arm, arm, ctrl, tuned[tag], sim_act, cfg),
+                              square_run(arm, tw, ctrl, tuned[tag], twin_actuator(arm), cfg))
+        rows[tag], traces[tag] = {"sim": ms, "twin": mt}, {"sim": ts, "twin": tt}
     print(f"\ntransfer ({args.controller}, square wave, means over joints):")
     print(f"{'tuned with':<17}{'where':<7}{'t_s [s]':>10}{'overshoot [%]':>15}{'e_ss [deg]':>12}{'t_r [s]':>10}")
     for tag, r in rows.items():
@@ -71,6 +97,9 @@ def main(argv=None):
     out = pathlib.Path(args.out)
     (out / "transfer.json").write_text(json.dumps(rows, indent=1))
     print(f"wrote {out / 'transfer.json'}")
+    if args.plot:
+        plot_transfer(args.plot, traces, arm.dt, arm.joint_names)
+        print(f"wrote {args.plot}")
     return rows
 
 

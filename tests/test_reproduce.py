@@ -1,0 +1,64 @@
+"""train.reproduce end to end on short horizons (tuning itself is tested in test_tuning):
+the folder it writes, and that its tables are the numbers its own rollouts give."""
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from drsmc_jax import config as cfglib
+from drsmc_jax import controllers, evaluate
+from drsmc_jax.gains import save_gains
+from train import report, reproduce, simulate
+
+SHORT = ["--set", "scenario.square.horizon_s=1.2", "--set", "scenario.disturbance.horizon_s=1.6"]
+
+
+def test_reproduce_writes_the_folder_and_its_report_comes_from_the_run(tmp_path, cfg, arm, capsys):
+    # default gains stand in for the tuned ones (--skip-tune reads <out>/tune/seed<s>/)
+    for n in reproduce.NAMES:
+        c = controllers.make(n, arm)
+        save_gains(tmp_path / "tune" / "seed0" / f"{n}.json", c, cfglib.default_gains(cfg, c, arm.nj),
+                   arm.joint_names)
+    res = reproduce.main(["--out", str(tmp_path), "--skip-tune", "--skip-actuator", "--seeds", "0",
+                          "--noise-seeds", "1", "--mass-scales", "1.1", "--friction-scales", "1.0"] + SHORT)
+    for f in ("metrics.json", "metrics.csv", "robust_cases.csv", "report.md", "gains/seed0/drsmc.json",
+              "fig6_7_square_sim.png", "fig10_11_square_twin.png", "fig8_disturbance_sim.png",
+              "fig12_13_disturbance_twin.png", "fig14_dist_freqs_sim.png", "fig14_dist_freqs_twin.png"):
+        assert (tmp_path / f).stat().st_size > 0, f
+    # Table 1's DRSMC row equals a plain train.simulate run (same gains, noise seed 0, nominal plant)
+    m = simulate.main(["--controller", "drsmc", "--gains", str(tmp_path / "gains/seed0/drsmc.json"),
+                       "--out", str(tmp_path / "sim")] + SHORT)
+    for k in ("rise_time", "settling_time", "overshoot", "ess"):
+        np.testing.assert_allclose(res["table1"]["sim_per_joint"]["drsmc"][k], evaluate.display_value(k, m[k]),
+                                   rtol=1e-7, atol=1e-12)
+    js = json.loads((tmp_path / "metrics.json").read_text())
+    rep = (tmp_path / "report.md").read_text()
+    for table, key in (("table1", "ess"), ("table1", "overshoot"), ("table2", "M_a")):
+        for where in ("sim", "twin"):
+            assert report._fmt(js[table][where]["drsmc"][key]) in rep
+    assert set(js["fig14"]["sim"]) == {"0.0", "0.5", "1.0", "4.0"}
+    # disturbance-free twin and sim differ (the twin is another plant with other drives)
+    assert js["table1"]["twin"]["pid"]["ess"] != js["table1"]["sim"]["pid"]["ess"]
+    cl = report.claims(js)
+    assert len(cl) >= 30 and all(c["evidence"] and c["where"] in ("sim", "twin") for c in cl)
+    assert f"Claims supported: {sum(c['supported'] for c in cl)} of {len(cl)}" in rep
+    # robustness cases: plants 1.0 and 1.1 (the nominal is always added) x 4 controllers
+    rows = list(csv.DictReader(open(tmp_path / "robust_cases.csv")))
+    sim_sq = [r for r in rows if r["where"] == "sim" and r["scenario"] == "square"]
+    assert len(sim_sq) == 8 and {r["mass_scale"] for r in sim_sq} == {"1.0", "1.1"}
+    # python -m train.report rewrites the same report from metrics.json
+    (tmp_path / "report.md").unlink()
+    report.main([str(tmp_path)])
+    assert (tmp_path / "report.md").read_text() == rep
+
+
+def test_reproduce_refuses_missing_gains_and_bad_lists(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        reproduce.main(["--out", str(tmp_path), "--skip-tune", "--seeds", "0"])
+    assert "--skip-tune but no gains" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        reproduce.main(["--out", str(tmp_path), "--seeds", "zero"])
+    assert "comma lists of numbers" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="no metrics.json"):
+        report.main([str(tmp_path / "nothing")])

@@ -1,0 +1,293 @@
+"""report.md for a train.reproduce folder: the paper's tables beside the measured ones,
+and every Section 4 claim checked against the numbers.
+
+    python -m train.report runs/reproduce     # rewrite report.md from metrics.json
+
+Nothing here is typed in except the paper's own figures (PAPER_TABLE1) and the
+claims' wording; every measured number comes from metrics.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+
+import numpy as np
+
+NAMES = ("pid", "ladrc", "smc", "drsmc")
+# Table 1 of the paper (real robot, means over the 6 joints)
+PAPER_TABLE1 = {"rise_time": (0.2097, 0.2482, 0.2442, 0.2162), "settling_time": (0.9834, 0.4096, 0.3213, 0.2763),
+                "overshoot": (29.7891, 0.1747, 0.0001, 0.0984), "ess": (0.0300, 0.0217, 0.0159, 0.0018)}
+LABELS = {"rise_time": "t_r [s]", "settling_time": "t_s [s]", "overshoot": "overshoot [%]", "ess": "e_ss [deg]",
+          "M_p": "M_p [deg]", "M_pp": "M_p-p [deg]", "M_a": "M_a [deg]", "iae": "IAE [deg s]",
+          "chattering": "chattering [Nm/step]"}
+WHERE = {"sim": "simulation", "twin": "hardware twin"}
+
+
+def _v(res, table, where, ctrl, key):
+    return float(res[table][where][ctrl].get(key, np.nan))
+
+
+def _best(res, table, where, key, largest=False):
+    vals = {n: _v(res, table, where, n, key) for n in NAMES}
+    f = max if largest else min
+    return f(vals, key=lambda n: vals[n] if np.isfinite(vals[n]) else (-np.inf if largest else np.inf)), vals
+
+
+def _fmt(x):
+    if x is None or np.isnan(x):
+        return "n/a"
+    return "never" if np.isinf(x) else f"{x:.4g}"
+
+
+def _vals(vals, unit=""):
+    return ", ".join(f"{n.upper()} {_fmt(v)}{unit}" for n, v in vals.items())
+
+
+def _reduction(a, b):
+    """percent by which b is below a"""
+    return (a - b) / a * 100 if a else np.nan
+
+
+def claims(res) -> list[dict]:
+    """Each claim of the paper's Section 4: wording, where checked, verdict, evidence."""
+    out = []
+
+    def add(claim, where, ok, evidence):
+        out.append({"claim": claim, "where": where, "supported": bool(ok), "evidence": evidence})
+
+    for where in ("sim", "twin"):
+        if where not in res.get("table1", {}):
+            continue
+        for key, what in (("settling_time", "the shortest settling time"), ("ess", "the smallest steady-state error")):
+            b, vals = _best(res, "table1", where, key)
+            add(f"DRSMC has {what} (Table 1, Fig. 6/10)", where, b == "drsmc",
+                f"best: {b.upper()}; {_vals(vals)}")
+        b, vals = _best(res, "table1", where, "overshoot", largest=True)
+        add("PID has the largest overshoot (Table 1: 29.8 %)", where, b == "pid", f"largest: {b.upper()}; "
+            f"{_vals(vals, ' %')}")
+        tr_p, tr_d = _v(res, "table1", where, "pid", "rise_time"), _v(res, "table1", where, "drsmc", "rise_time")
+        add("DRSMC's rise time is close to PID's, the fastest the system gives (within 10 %; paper: 3 %)", where,
+            abs(tr_d - tr_p) <= 0.1 * tr_p, f"t_r DRSMC {_fmt(tr_d)} s vs PID {_fmt(tr_p)} s "
+            f"({_fmt((tr_d / tr_p - 1) * 100)} %)")
+        ts_d = _v(res, "table1", where, "drsmc", "settling_time")
+        add("DRSMC's settling time approximates its rise time (smooth transient; paper: t_s/t_r = 1.28)", where,
+            ts_d <= 1.5 * tr_d, f"t_s/t_r = {_fmt(ts_d / tr_d)}")
+        os_d = _v(res, "table1", where, "drsmc", "overshoot")
+        add("DRSMC mostly exhibits no overshoot (< 1 %; paper 0.098 %)", where, os_d < 1.0, f"{_fmt(os_d)} %")
+        for a, b, key, pct, name in (("pid", "ladrc", "settling_time", 58.3, "settling time"),
+                                     ("pid", "ladrc", "ess", 27.6, "steady-state error"),
+                                     ("ladrc", "smc", "settling_time", 21.5, "settling time"),
+                                     ("ladrc", "smc", "ess", 26.7, "steady-state error")):
+            va, vb = _v(res, "table1", where, a, key), _v(res, "table1", where, b, key)
+            r = _reduction(va, vb)
+            add(f"{b.upper()} reduces the {name} against {a.upper()} (paper: by {pct} %)", where, r > 0,
+                f"{a.upper()} {_fmt(va)} -> {b.upper()} {_fmt(vb)}: {_fmt(r)} % lower")
+        trs = {n: _v(res, "table1", where, n, "rise_time") for n in NAMES}
+        add("SMC rises more slowly than PID and DRSMC (Fig. 6)", where,
+            trs["smc"] > trs["pid"] and trs["smc"] > trs["drsmc"], f"t_r: {_vals(trs, ' s')}")
+    for where in ("sim", "twin"):
+        if where not in res.get("table2", {}):
+            continue
+        for key, largest, who, what in (("M_p", True, "pid", "PID has the largest error caused by the dynamic "
+                                         "disturbance (M_p)"),
+                                        ("M_a", True, "pid", "PID has the largest stable error (M_a)"),
+                                        ("M_pp", False, "drsmc", "DRSMC has the least peak-valley error (M_p-p)"),
+                                        ("M_a", False, "drsmc", "DRSMC has the least average error (M_a)")):
+            b, vals = _best(res, "table2", where, key, largest=largest)
+            add(f"{what} (Table 2, Fig. 8/12)", where, b == who,
+                f"{'largest' if largest else 'least'}: {b.upper()}; {_vals(vals, ' deg')}")
+        v = {n: {k: _v(res, "table2", where, n, k) for k in ("M_p", "M_a")} for n in NAMES}
+        add("LADRC suppresses the disturbance, especially its constant part, against PID (M_a lower)", where,
+            v["ladrc"]["M_a"] < v["pid"]["M_a"], f"M_a LADRC {_fmt(v['ladrc']['M_a'])} vs PID {_fmt(v['pid']['M_a'])} deg")
+        add("SMC greatly decreases the maximum error against LADRC (M_p lower)", where,
+            v["smc"]["M_p"] < v["ladrc"]["M_p"], f"M_p SMC {_fmt(v['smc']['M_p'])} vs LADRC {_fmt(v['ladrc']['M_p'])} deg")
+        add("SMC's stable error is larger than LADRC's (M_a higher)", where, v["smc"]["M_a"] > v["ladrc"]["M_a"],
+            f"M_a SMC {_fmt(v['smc']['M_a'])} vs LADRC {_fmt(v['ladrc']['M_a'])} deg")
+    for where, d in res.get("fig14", {}).items():
+        freqs = sorted(d, key=float)
+        ma = [d[f]["M_a"] for f in freqs]
+        add("DRSMC suppresses low-frequency disturbances best: its error grows with the disturbance frequency "
+            "(Fig. 14)", where, bool(np.all(np.diff(ma) >= 0)),
+            "M_a: " + ", ".join(f"{float(f):g} Hz {_fmt(m)}" for f, m in zip(freqs, ma)) + " deg")
+        low = [f for f in freqs if float(f) <= 0.5]
+        mx = max(d[f]["max_err_last_1s"] for f in low)
+        add("DRSMC's joint error stays under 0.01 deg within the -3 dB bandwidth (0 and 0.5 Hz) (Fig. 14)", where,
+            mx < 0.01, "max |e| over the last second: " + ", ".join(
+                f"{float(f):g} Hz {_fmt(d[f]['max_err_last_1s'])}" for f in low) + " deg")
+    act = res.get("actuation")
+    if act:
+        v = act.get("network_val", {})
+        if "mae" in v:
+            add("The actuation network predicts the delivered torque better than the ideal model (Fig. 3)", "twin",
+                v["mae"] < v["mae_ideal"], f"validation MAE net {_fmt(v['mae'])} vs ideal {_fmt(v['mae_ideal'])} Nm "
+                "(paper: 0.297 vs 0.578)")
+        t = act.get("transfer", {})
+        if t:
+            def deg(tag, k):
+                return t[tag]["twin"][k] - t[tag]["sim"][k]
+            tw = {tag: t[tag]["twin"] for tag in ("ideal", "mlp")}
+            ok = tw["mlp"]["settling_time"] < tw["ideal"]["settling_time"] and tw["mlp"]["overshoot"] < tw["ideal"]["overshoot"]
+            add("Gains tuned with the actuation network in the loop transfer to the robot better (Fig. 4)", "twin", ok,
+                f"on the twin: tuned-with-network t_s {_fmt(tw['mlp']['settling_time'])} s, overshoot "
+                f"{_fmt(tw['mlp']['overshoot'])} %; tuned-with-ideal t_s {_fmt(tw['ideal']['settling_time'])} s, "
+                f"overshoot {_fmt(tw['ideal']['overshoot'])} % (sim->twin change of t_s: network "
+                f"{_fmt(deg('mlp', 'settling_time'))} s, ideal {_fmt(deg('ideal', 'settling_time'))} s)")
+    rb = res.get("robust", {})
+    for scen, keys in (("square", ("settling_time", "ess")), ("disturbance", ("M_pp", "M_a"))):
+        r = rb.get(scen, {}).get("sim")
+        if not r:
+            continue
+        for k in keys:
+            share = r["best_share"][k]
+            add(f"Robustness (asserted in Sec. 5): DRSMC stays best on {LABELS[k]} across tuning seeds, noise seeds "
+                f"and perturbed plants (best in most cases)", "sim", share["drsmc"] > 0.5,
+                f"share of {r['cases_per_controller']} cases won: " + ", ".join(
+                    f"{n.upper()} {share[n] * 100:.0f} %" for n in NAMES))
+    return out
+
+
+def _table(res, table, keys, paper=None) -> str:
+    head = "| | " + " | ".join(n.upper() for n in NAMES) + " |"
+    lines = [head, "|---" * (len(NAMES) + 1) + "|"]
+    for k in keys:
+        if paper and k in paper:
+            lines.append(f"| {LABELS[k]} paper (robot) | " + " | ".join(f"{v:.4g}" for v in paper[k]) + " |")
+        for where in ("sim", "twin"):
+            if where in res.get(table, {}):
+                lines.append(f"| {LABELS[k]} {WHERE[where]} | " + " | ".join(
+                    _fmt(_v(res, table, where, n, k)) for n in NAMES) + " |")
+    for where in ("sim", "twin"):
+        if where in res.get(table, {}):
+            div = [n.upper() for n in NAMES if res[table][where][n].get("diverged")]
+            if div:
+                lines.append(f"| diverged ({WHERE[where]}) | " + " | ".join(
+                    "yes" if n.upper() in div else "no" for n in NAMES) + " |")
+    return "\n".join(lines)
+
+
+def _spread_table(d, keys) -> str:
+    lines = ["| | " + " | ".join(n.upper() for n in NAMES) + " |", "|---" * (len(NAMES) + 1) + "|"]
+    for k in keys:
+        lines.append(f"| {LABELS[k]} | " + " | ".join(
+            f"{_fmt(d[n][k]['mean'])} ± {_fmt(d[n][k]['std'])} [{_fmt(d[n][k]['min'])}, {_fmt(d[n][k]['max'])}]"
+            for n in NAMES) + " |")
+    return "\n".join(lines)
+
+
+def render(res) -> str:
+    meta = res.get("meta", {})
+    b = meta.get("budget", {})
+    cl = claims(res)
+    n_ok = sum(c["supported"] for c in cl)
+    t = meta.get("timings", {})
+    L = ["# Reproduction of the paper's Section 4", "",
+         f"Generated by `python -m train.reproduce` on {meta.get('date', '?')} ({meta.get('device', '?')}, "
+         f"jax {meta.get('jax', '?')}, drsmc_jax {meta.get('drsmc_jax', '?')}); config "
+         f"`{meta.get('config_file', '?')}` with overrides {meta.get('overrides', [])}; tuning seeds "
+         f"{meta.get('tuning_seeds')}, {meta.get('noise_seeds')} sensor-noise seeds per robustness case.",
+         f"Budget: population {b.get('population')}, {b.get('generations')} generations per stage, "
+         f"{b.get('scenarios_per_candidate')} scenarios per candidate, {b.get('horizon_s')} s rollouts "
+         f"(paper: 400 x 400). Wall time: tuning {t.get('tuning_s', 0):.0f} s, evaluation "
+         f"{t.get('evaluation_s', 0):.0f} s, actuation network + transfer {t.get('actuation_s', 0):.0f} s.",
+         "Every number below is read from `metrics.json` in this folder; the gains are in `gains/`.",
+         "The paper's Table 1 is from the real robot; here 'simulation' is the nominal MJX arm and "
+         "'hardware twin' the perturbed arm with the twin's drives (delay, current lag, noise, ripple, "
+         "Stribeck friction, +8 % links, 0.5 kg payload), which no tuner saw.", "",
+         f"**Claims supported: {n_ok} of {len(cl)}.**", "",
+         "## Table 1: square-wave step response (means over the 6 joints)",
+         "Figures: `fig6_7_square_sim.png` (angles and torques, simulation), `fig10_11_square_twin.png` (twin).", "",
+         _table(res, "table1", ("rise_time", "settling_time", "overshoot", "ess", "iae", "chattering"), PAPER_TABLE1),
+         "", "## Table 2: disturbance rejection, Eq. 29 (Tq_i = 25 % of rated, 4 Hz, t1 = 0.5 s; sine 11.46 deg, 1 Hz)",
+         "The paper gives Table 2's orderings, not numbers usable here. Figures: `fig8_disturbance_sim.png`, "
+         "`fig12_13_disturbance_twin.png` (joint errors) and `*_angles.png` (angles and torques).", "",
+         _table(res, "table2", ("M_p", "M_pp", "M_a", "iae", "chattering")), ""]
+    if res.get("fig14"):
+        L += ["## Fig. 14: DRSMC under disturbance frequencies d1-d4 = 0, 0.5, 1, 4 Hz",
+              "Figures: `fig14_dist_freqs_sim.png`, `fig14_dist_freqs_twin.png`.", "",
+              "| | " + " | ".join(f"{float(f):g} Hz" for f in sorted(res["fig14"]["sim"], key=float)) + " |",
+              "|---" * (len(res["fig14"]["sim"]) + 1) + "|"]
+        for where, d in res["fig14"].items():
+            fs = sorted(d, key=float)
+            for k, lab in (("M_p", "M_p [deg]"), ("M_a", "M_a [deg]"), ("max_err_last_1s", "max abs e, last 1 s [deg]")):
+                L.append(f"| {lab} {WHERE[where]} | " + " | ".join(_fmt(d[f][k]) for f in fs) + " |")
+        L.append("")
+    act = res.get("actuation")
+    if act:
+        v = act.get("network_val", {})
+        L += ["## Fig. 3 and Fig. 4: actuation network and transfer",
+              f"Network validation (held-out twin runs, mean over joints): MAE {_fmt(v.get('mae'))} Nm vs the ideal "
+              f"actuator's {_fmt(v.get('mae_ideal'))} Nm; RMS {_fmt(v.get('rms'))} vs {_fmt(v.get('rms_ideal'))} Nm "
+              "(paper: MAE 0.297 vs 0.578). Figure: `fig3_actuation_network.png`.", "",
+              "DRSMC law tuned twice (same budget), with the ideal actuator and with the network in the loop, then "
+              "run on the square wave (`fig4_transfer.png`):", "",
+              "| tuned with | where | t_s [s] | overshoot [%] | e_ss [deg] | t_r [s] |", "|---|---|---|---|---|---|"]
+        for tag, r in act.get("transfer", {}).items():
+            for where in ("sim", "twin"):
+                m = r[where]
+                L.append(f"| {'ideal actuator' if tag == 'ideal' else 'actuation network'} | {where} | "
+                         f"{_fmt(m['settling_time'])} | {_fmt(m['overshoot'])} | {_fmt(m['ess'])} | "
+                         f"{_fmt(m['rise_time'])} |")
+        L.append("")
+    rb = res.get("robust", {})
+    if rb:
+        L += ["## Robustness: tuning seeds x noise seeds x perturbed plants",
+              "Mean ± std [min, max] over all cases; plants: link mass x "
+              + "/".join(sorted({f"{p['mass_scale']:g}" for p in res.get('plants', [])}))
+              + ", friction (Coulomb, viscous) x "
+              + "/".join(sorted({f"{p['friction_scale']:g}" for p in res.get('plants', [])}))
+              + ". Every case is in `robust_cases.csv`.", ""]
+        for scen, keys in (("square", ("rise_time", "settling_time", "overshoot", "ess")),
+                           ("disturbance", ("M_p", "M_pp", "M_a"))):
+            for where, r in rb.get(scen, {}).items():
+                L += [f"### {scen}, {WHERE[where]} ({r['cases_per_controller']} cases per controller; diverged: "
+                      + ", ".join(f"{n.upper()} {r['diverged'][n]}" for n in NAMES) + ")", "",
+                      _spread_table(r["spread"], keys), "",
+                      "Share of cases in which each controller is best: " + "; ".join(
+                          f"{LABELS[k]}: " + ", ".join(f"{n.upper()} {r['best_share'][k][n] * 100:.0f} %" for n in NAMES)
+                          for k in keys), ""]
+        ts = res.get("tuning_seeds", {})
+        if ts:
+            L += ["### Over tuning seeds only (nominal plant, all noise seeds)", ""]
+            for scen, keys in (("square", ("settling_time", "ess")), ("disturbance", ("M_pp", "M_a"))):
+                for where, d in ts.get(scen, {}).items():
+                    L += [f"{scen}, {WHERE[where]}:", "", _spread_table(d, keys), ""]
+    L += ["## Claims of Section 4, one by one", "", "| claim | where | verdict | numbers |", "|---|---|---|---|"]
+    for c in cl:
+        L.append(f"| {c['claim']} | {WHERE.get(c['where'], c['where'])} | "
+                 f"{'supported' if c['supported'] else '**not supported**'} | {c['evidence']} |")
+    L.append("")
+    return "\n".join(L)
+
+
+def write(out, res) -> pathlib.Path:
+    path = pathlib.Path(out) / "report.md"
+    tmp = path.with_suffix(".md.tmp")
+    tmp.write_text(render(res))
+    tmp.replace(path)
+    return path
+
+
+def claims_summary(res) -> str:
+    cl = claims(res)
+    lines = [f"claims supported: {sum(c['supported'] for c in cl)} of {len(cl)}"]
+    for c in cl:
+        lines.append(f"  [{'yes' if c['supported'] else ' no'}] ({c['where']}) {c['claim']}: {c['evidence']}")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("folder", nargs="?", default="runs/reproduce")
+    args = p.parse_args(argv)
+    f = pathlib.Path(args.folder) / "metrics.json"
+    if not f.is_file():
+        raise SystemExit(f"error: no metrics.json in '{args.folder}' (run python -m train.reproduce first)")
+    res = json.loads(f.read_text())
+    path = write(args.folder, res)
+    print(f"wrote {path}")
+    print(claims_summary(res))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,411 @@
+"""Redo the paper's Section 4 on the simulated arm and its hardware twin.
+
+    python -m train.reproduce                       # small budget (CPU), runs/reproduce
+    python -m train.reproduce --paper               # the paper's budget (configs/paper.toml; a GPU)
+    python -m train.reproduce --resume              # continue an interrupted run (checkpoints kept)
+    python -m train.report runs/reproduce           # rewrite report.md from metrics.json
+
+Steps, all from one config and the seeds given:
+1. tune PID, LADRC, SMC and DRSMC with the same pipeline and budget (ESO under J,
+   law under J_e, joint fine-tune), once per tuning seed (--seeds);
+2. Table 1 (square wave, Figs. 6-7 / 10-11) and Table 2 (Eq. 29 disturbance,
+   Figs. 8 / 12-13), in simulation and on the hardware twin;
+3. DRSMC under disturbance frequencies 0, 0.5, 1 and 4 Hz (Fig. 14);
+4. robustness: both tables over the tuning seeds, sensor-noise seeds and
+   perturbed plants (link mass x0.9/1/1.1, friction x0.7/1/1.3);
+5. the actuation network (data from the twin, Fig. 3) and the transfer
+   experiment (Fig. 4);
+then writes gains/, metrics.json, metrics.csv, robust_cases.csv, *.png and report.md.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import json
+import pathlib
+import platform
+import shutil
+import time
+
+import drsmc_jax  # noqa: F401  (sets the CPU XLA flag before JAX starts)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from drsmc_jax import config as cfglib
+from drsmc_jax import controllers, evaluate, robust, tuning
+from drsmc_jax.controllers.base import combine
+from drsmc_jax.gains import load_gains
+from drsmc_jax.twin import twin_actuator, twin_arm
+from train import pipeline, report, tuning_cli
+from train.common import fail
+
+PAPER_CONFIG = pathlib.Path(__file__).resolve().parent.parent / "configs" / "paper.toml"
+NAMES = ("pid", "ladrc", "smc", "drsmc")
+FIG14_FREQS = (0.0, 0.5, 1.0, 4.0)
+METRICS = {"square": ("rise_time", "settling_time", "overshoot", "ess", "iae", "chattering"),
+           "disturbance": ("M_p", "M_pp", "M_a", "iae", "chattering")}
+
+
+def parse(argv):
+    p = tuning_cli.parser(__doc__, NAMES)
+    p.set_defaults(out="runs/reproduce")
+    p.add_argument("--paper", action="store_true", help="the paper's budget (configs/paper.toml) unless --config")
+    p.add_argument("--seeds", default="0,1", help="tuning seeds (comma list); tables use the first, spreads all")
+    p.add_argument("--noise-seeds", type=int, default=3, help="sensor-noise seeds per robustness case")
+    p.add_argument("--mass-scales", default="0.9,1.0,1.1")
+    p.add_argument("--friction-scales", default="0.7,1.0,1.3")
+    p.add_argument("--skip-tune", action="store_true", help="use the gains already under <out>/tune")
+    p.add_argument("--skip-actuator", action="store_true", help="skip Fig. 3/4 (actuation network, transfer)")
+    p.add_argument("--actuator-runs", type=int, default=64, help="twin logs for the network (x 8 s)")
+    args = p.parse_args(argv)
+    if args.paper and args.config is None:
+        args.config = str(PAPER_CONFIG)
+    try:
+        args.seed_list = [int(s) for s in args.seeds.split(",")]
+        args.mass_list = [float(s) for s in args.mass_scales.split(",")]
+        args.fric_list = [float(s) for s in args.friction_scales.split(",")]
+    except ValueError as exc:
+        fail(f"--seeds/--mass-scales/--friction-scales must be comma lists of numbers: {exc}")
+    if args.noise_seeds < 1 or not args.seed_list:
+        fail("need at least one tuning seed and --noise-seeds >= 1")
+    return args
+
+
+# ----------------------------------------------------------------------------- tuning
+def tune_seed(args, cfg, arm, seed: int, out: pathlib.Path) -> dict:
+    """The four pipelines for one tuning seed; a controller whose final gains exist is
+    kept when resuming, an interrupted stage continues from its checkpoint."""
+    cfg_s = copy.deepcopy(cfg)
+    cfg_s["tune"]["seed"] = seed
+    settings = tuning.settings_from_config(cfg_s)
+    a = copy.copy(args)
+    a.out = str(out)
+    paths = {}
+    for name in NAMES:
+        final = out / f"{name}.json"
+        if not (args.resume and final.is_file()):
+            r = pipeline.run_one(a, cfg_s, arm, settings, name)
+            if r.get("stopped"):
+                fail(f"tuning {name} (seed {seed}) stopped early; rerun with --resume")
+        paths[name] = final
+    return paths
+
+
+def load_all(arm, paths: dict) -> dict:
+    return {n: load_gains(p, controllers.make(n, arm), arm.nj) for n, p in paths.items()}
+
+
+# ------------------------------------------------------------------------- evaluation
+class Evaluator:
+    """All four laws in one compiled rollout per (horizon, actuator): every case of an
+    experiment (controllers x seeds x plants x scenarios) is one vmapped batch."""
+
+    def __init__(self, arm, cfg):
+        self.arm, self.cfg = arm, cfg
+        self.ctrls = tuple(controllers.make(n, arm) for n in NAMES)
+        self.sensor = cfglib.sensor_from_config(cfg)
+        self.actuators = {"sim": None, "twin": twin_actuator(arm)}
+        self._fns = {}
+
+    def _fn(self, horizon, where):
+        key = (horizon, where)
+        if key not in self._fns:
+            run = robust.make_plant_rollout(self.arm, combine(self.ctrls), horizon, sensor=self.sensor,
+                                            actuator=self.actuators[where], record=("q", "q_ref", "tau"))
+            self._fns[key] = jax.jit(jax.vmap(run))
+        return self._fns[key]
+
+    def run(self, where, scenario_name, cases, gains_by_seed, plants):
+        """cases: list of dicts with ctrl, tseed, plant (index into `plants`), noise, and
+        optionally dist_freq. Returns (traces batched over cases, metrics per case)."""
+        arm, cfg = self.arm, self.cfg
+        sc_cfg = dict(cfg["scenario"][scenario_name])
+        scs, sc_cfgs = [], []
+        for c in cases:
+            s = dict(sc_cfg)
+            if "dist_freq" in c:  # Fig. 14: windows of one reference period, whatever the disturbance's
+                s["dist_freq"] = c["dist_freq"]
+                s["metric_cycle_s"] = 1.0 / float(s.get("freq", 1.0))
+            ccfg = copy.deepcopy(cfg)
+            ccfg["scenario"][scenario_name] = s
+            sc, T = cfglib.scenario_from_config(ccfg, scenario_name, arm, jax.random.PRNGKey(c["noise"]))
+            scs.append(sc)
+            sc_cfgs.append(s)
+        stack = lambda xs: jax.tree_util.tree_map(lambda *v: jnp.stack(v), *xs)
+        idx = jnp.asarray([NAMES.index(c["ctrl"]) for c in cases])
+        params = tuple(stack([gains_by_seed[c["tseed"]][n] for c in cases]) for n in NAMES)
+        pl = jax.tree_util.tree_map(lambda x: jnp.asarray(x[np.asarray([c["plant"] for c in cases])]), plants)
+        tr = jax.block_until_ready(self._fn(T, where)((idx, params), stack(scs), pl))
+        per = []
+        for i, s in enumerate(sc_cfgs):
+            m = evaluate.scenario_metrics(jax.tree_util.tree_map(lambda x: x[i], tr), s, arm.dt)
+            per.append({k: np.asarray(evaluate.display_value(k, v)) for k, v in m.items()})
+        return tr, per
+
+
+def mean_metrics(m: dict, keys) -> dict:
+    out = {k: float(np.mean(m[k])) for k in keys if k in m}
+    out["diverged"] = bool(np.any(m["diverged"]))
+    return out
+
+
+def spread(values) -> dict:
+    """Statistics over the finite values; `nonfinite` counts the rest (e.g. a joint that
+    never settles has no settling time)."""
+    v = np.asarray(values, float)
+    f = v[np.isfinite(v)]
+    st = ({"mean": float(np.mean(f)), "std": float(np.std(f)), "min": float(np.min(f)), "max": float(np.max(f))}
+          if f.size else dict.fromkeys(("mean", "std", "min", "max"), float("nan")))
+    return st | {"n": int(v.size), "nonfinite": int(v.size - f.size)}
+
+
+def best_share(rows, keys, names) -> dict:
+    """Per metric: the share of cases (grouped by everything but the controller) in
+    which each controller has the smallest value."""
+    groups = {}
+    for r in rows:
+        groups.setdefault(r["group"], {})[r["ctrl"]] = r["metrics"]
+    out = {}
+    for k in keys:
+        wins = dict.fromkeys(names, 0)
+        n = 0
+        for g in groups.values():
+            if set(names) <= set(g):
+                vals = np.asarray([g[c].get(k, np.nan) for c in names], float)
+                if not np.any(np.isnan(vals)) and np.isfinite(np.min(vals)):  # inf (never settled) loses
+                    wins[names[int(np.argmin(vals))]] += 1
+                    n += 1
+        out[k] = {c: (wins[c] / n if n else float("nan")) for c in names}
+    return out
+
+
+def plot_errors(path, traces: dict, dt, joint_names, title, t1=None):
+    """Figs. 8/12/14 style: each joint's tracking error under each run."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    nj = len(joint_names)
+    fig, axes = plt.subplots(1, nj, figsize=(3.2 * nj, 3.4), sharex=True)
+    for label, tr in traces.items():
+        e = np.rad2deg(np.asarray(tr.q_ref) - np.asarray(tr.q))
+        t = np.arange(e.shape[0]) * dt
+        for j in range(nj):
+            axes[j].plot(t, e[:, j], lw=0.9, label=label)
+    for j in range(nj):
+        axes[j].set_title(joint_names[j], fontsize=9)
+        axes[j].set_xlabel("time [s]")
+        if t1 is not None:
+            axes[j].axvline(t1, color="k", lw=0.5, ls=":")
+    axes[0].set_ylabel("joint error [deg]")
+    axes[0].legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def member(tr, i):
+    return jax.tree_util.tree_map(lambda x: np.asarray(x[i]), tr)
+
+
+def experiments(args, cfg, arm, gains_by_seed, out: pathlib.Path) -> dict:
+    ev = Evaluator(arm, cfg)
+    base = robust.plant_params(arm)
+    # the nominal plant is always in the grid: the tables use it
+    masses = sorted(set(args.mass_list) | {1.0})
+    frictions = sorted(set(args.fric_list) | {1.0})
+    plant_labels, grid = robust.grid(base, masses, frictions)
+    nominal = plant_labels.index({"mass_scale": 1.0, "friction_scale": 1.0})
+    twin_pl = robust.stack([robust.plant_params(twin_arm(arm))])
+    s0 = args.seed_list[0]
+    res = {"table1": {}, "table2": {}, "fig14": {}, "tuning_seeds": {}, "robust": {}}
+    robust_rows = []
+    for scen, table in (("square", "table1"), ("disturbance", "table2")):
+        keys = METRICS[scen]
+        for where, plants in (("sim", grid), ("twin", twin_pl)):
+            cases = []
+            for ts in args.seed_list:
+                for pi in (range(len(plant_labels)) if where == "sim" else [0]):
+                    for ns in range(args.noise_seeds):
+                        for n in NAMES:
+                            cases.append(dict(ctrl=n, tseed=ts, plant=pi, noise=ns))
+            if scen == "disturbance":  # Fig. 14: DRSMC (first tuning seed) at each disturbance frequency
+                for f in FIG14_FREQS:
+                    cases.append(dict(ctrl="drsmc", tseed=s0, plant=nominal if where == "sim" else 0, noise=0,
+                                      dist_freq=f, fig14=True))
+            t0 = time.perf_counter()
+            tr, per = ev.run(where, scen, cases, gains_by_seed, plants)
+            print(f"{scen}/{where}: {len(cases)} rollouts in {time.perf_counter() - t0:.1f}s (incl. compile)",
+                  flush=True)
+            nom_pl = nominal if where == "sim" else 0
+            main = {c["ctrl"]: i for i, c in enumerate(cases)
+                    if not c.get("fig14") and c["tseed"] == s0 and c["plant"] == nom_pl and c["noise"] == 0}
+            res[table][where] = {n: mean_metrics(per[i], keys) for n, i in main.items()}
+            res[table][where + "_per_joint"] = {n: {k: np.asarray(per[i][k]).tolist() for k in keys}
+                                                for n, i in main.items()}
+            traces = {n.upper(): member(tr, i) for n, i in main.items()}
+            tag = {"square": {"sim": "fig6_7", "twin": "fig10_11"}, "disturbance": {"sim": "fig8", "twin": "fig12_13"}}
+            png = out / f"{tag[scen][where]}_{scen}_{where}.png"
+            title = f"{scen} / {'simulation' if where == 'sim' else 'hardware twin'}"
+            if scen == "square":
+                evaluate.plot_compare(png, traces, arm.dt, arm.joint_names, title)
+            else:
+                evaluate.plot_compare(out / f"{tag[scen][where]}_{scen}_{where}_angles.png", traces, arm.dt,
+                                      arm.joint_names, title)
+                plot_errors(png, traces, arm.dt, arm.joint_names, title + ": joint errors",
+                            float(cfg["scenario"][scen].get("dist_t1", 0.5)))
+            # spreads: over tuning seeds (nominal plant, all noise seeds) and over everything
+            rows = []
+            for i, c in enumerate(cases):
+                if c.get("fig14"):
+                    continue
+                pl = plant_labels[c["plant"]] if where == "sim" else {"mass_scale": "twin", "friction_scale": "twin"}
+                m = mean_metrics(per[i], keys)
+                rows.append({"group": (c["tseed"], c["plant"], c["noise"]), "ctrl": c["ctrl"], "metrics": m})
+                robust_rows.append({"scenario": scen, "where": where, "tuning_seed": c["tseed"], **pl,
+                                    "noise_seed": c["noise"], "controller": c["ctrl"], **m})
+            res["robust"].setdefault(scen, {})[where] = {
+                "spread": {n: {k: spread([r["metrics"][k] for r in rows if r["ctrl"] == n]) for k in keys}
+                           for n in NAMES},
+                "best_share": best_share(rows, keys, NAMES),
+                "diverged": {n: int(sum(r["metrics"]["diverged"] for r in rows if r["ctrl"] == n)) for n in NAMES},
+                "cases_per_controller": len(rows) // len(NAMES)}
+            seed_rows = [r for r in rows if r["group"][1] == nom_pl]
+            res["tuning_seeds"].setdefault(scen, {})[where] = {
+                n: {k: spread([r["metrics"][k] for r in seed_rows if r["ctrl"] == n]) for k in keys} for n in NAMES}
+            if scen == "disturbance":
+                f14 = {i: c for i, c in enumerate(cases) if c.get("fig14")}
+                res["fig14"][where] = {}
+                f14_traces = {}
+                for i, c in f14.items():
+                    m = per[i]
+                    e = np.rad2deg(np.asarray(tr.q_ref[i]) - np.asarray(tr.q[i]))
+                    last = e[-int(round(1.0 / arm.dt)):]  # the last second
+                    res["fig14"][where][str(c["dist_freq"])] = {
+                        "M_p": float(np.mean(m["M_p"])), "M_pp": float(np.mean(m["M_pp"])),
+                        "M_a": float(np.mean(m["M_a"])), "max_err_last_1s": float(np.max(np.abs(last))),
+                        "max_err_last_1s_per_joint": np.max(np.abs(last), axis=0).tolist(),
+                        "diverged": bool(m["diverged"])}
+                    f14_traces[f"d{len(f14_traces) + 1}: {c['dist_freq']:g} Hz"] = member(tr, i)
+                plot_errors(out / f"fig14_dist_freqs_{where}.png", f14_traces, arm.dt, arm.joint_names,
+                            f"DRSMC under disturbance frequencies ({where})",
+                            float(cfg["scenario"][scen].get("dist_t1", 0.5)))
+    res["plants"] = plant_labels
+    res["_robust_rows"] = robust_rows
+    return res
+
+
+# ------------------------------------------------------------------------- actuation
+def actuation(args, cfg_path_args, out: pathlib.Path) -> dict:
+    from train import collect_actuator_data, train_actuator, transfer
+    d = out / "actuator"
+    log = d / "twin_log.npz"
+    net = d / "net.npz"
+    if not (args.resume and log.is_file()):
+        collect_actuator_data.main(cfg_path_args + ["--runs", str(args.actuator_runs), "--out", str(log)])
+    if not (args.resume and net.is_file()):
+        train_actuator.main(cfg_path_args + ["--data", str(log), "--out", str(net), "--plot",
+                                             str(out / "fig3_actuation_network.png"), "--no-progress"])
+    with np.load(net, allow_pickle=False) as z:
+        meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
+    tr_args = cfg_path_args + ["--controller", "drsmc", "--net", str(net), "--out", str(out / "transfer"),
+                               "--plot", str(out / "fig4_transfer.png")]
+    if args.no_progress:
+        tr_args.append("--no-progress")
+    if args.resume:
+        tr_args.append("--resume")
+    rows = transfer.main(tr_args)
+    val = meta.get("val", {})
+    return {"network_val": {k: float(np.mean(v)) for k, v in val.items()}, "transfer": rows}
+
+
+# ------------------------------------------------------------------------------ main
+def write_csv(path, rows, fields=None):
+    fields = fields or sorted({k for r in rows for k in r})
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        for r in rows:
+            w.writerow(r)
+
+
+def summary_rows(res) -> list:
+    rows = []
+    for table in ("table1", "table2"):
+        for where in ("sim", "twin"):
+            for ctrl, m in res[table].get(where, {}).items():
+                for k, v in m.items():
+                    rows.append({"table": table, "where": where, "controller": ctrl, "metric": k, "value": v})
+    for where, d in res["fig14"].items():
+        for f, m in d.items():
+            for k, v in m.items():
+                if not isinstance(v, list):
+                    rows.append({"table": "fig14", "where": where, "controller": f"drsmc@{f}Hz", "metric": k,
+                                 "value": v})
+    for scen, d in res["robust"].items():
+        for where, r in d.items():
+            for ctrl, ms in r["spread"].items():
+                for k, s in ms.items():
+                    for stat in ("mean", "std", "min", "max"):
+                        rows.append({"table": f"robust_{scen}", "where": where, "controller": ctrl,
+                                     "metric": f"{k}_{stat}", "value": s[stat]})
+    return rows
+
+
+def main(argv=None):
+    args = parse(argv)
+    t_start = time.perf_counter()
+    cfg, arm, settings = tuning_cli.setup(args)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_args = (["--config", args.config] if args.config else []) + sum([["--set", s] for s in args.set], [])
+    timings = {}
+    gains_by_seed, gain_paths = {}, {}
+    t0 = time.perf_counter()
+    for s in args.seed_list:
+        tdir = out / "tune" / f"seed{s}"
+        if args.skip_tune:
+            paths = {n: tdir / f"{n}.json" for n in NAMES}
+            missing = [str(p) for p in paths.values() if not p.is_file()]
+            if missing:
+                fail(f"--skip-tune but no gains at {missing}; run without --skip-tune first")
+        else:
+            paths = tune_seed(args, cfg, arm, s, tdir)
+        gains_by_seed[s] = load_all(arm, paths)
+        gdir = out / "gains" / f"seed{s}"
+        gdir.mkdir(parents=True, exist_ok=True)
+        for n, p in paths.items():
+            shutil.copyfile(p, gdir / f"{n}.json")
+        gain_paths[s] = {n: str(gdir / f"{n}.json") for n in paths}
+    timings["tuning_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res = experiments(args, cfg, arm, gains_by_seed, out)
+    timings["evaluation_s"] = time.perf_counter() - t0
+    robust_rows = res.pop("_robust_rows")
+    if not args.skip_actuator:
+        t0 = time.perf_counter()
+        res["actuation"] = actuation(args, cfg_args, out)
+        timings["actuation_s"] = time.perf_counter() - t0
+    timings["total_s"] = time.perf_counter() - t_start
+    dev = jax.devices()[0]
+    res["meta"] = {"config": cfg, "config_file": args.config or "configs/default.toml", "overrides": args.set,
+                   "tuning_seeds": args.seed_list, "noise_seeds": args.noise_seeds,
+                   "budget": {"population": settings.ga.population, "generations": settings.ga.generations,
+                              "scenarios_per_candidate": settings.n_scenarios, "horizon_s": settings.horizon_s},
+                   "gains": gain_paths, "timings": timings, "device": f"{dev.platform}:{dev.device_kind}",
+                   "jax": jax.__version__, "drsmc_jax": drsmc_jax.__version__, "host": platform.node(),
+                   "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+    (out / "metrics.json").write_text(json.dumps(res, indent=1, default=float))
+    write_csv(out / "metrics.csv", summary_rows(res), ["table", "where", "controller", "metric", "value"])
+    write_csv(out / "robust_cases.csv", robust_rows)
+    path = report.write(out, res)
+    print(f"reproduction done in {timings['total_s']:.0f}s; wrote {out}/metrics.json, metrics.csv, "
+          f"robust_cases.csv, figures and {path}")
+    print(report.claims_summary(res))
+    return res
+
+
+if __name__ == "__main__":
+    main()
