@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from drsmc_jax import chain
 from drsmc_jax.plant import Arm
 
 
@@ -23,8 +24,29 @@ class Nominal(NamedTuple):
     dynamics: object  # (q, dq) -> (D, C0 dq + G0), one pass
 
 
-def make_nominal(arm: Arm, mjx_model: mjx.Model | None = None) -> Nominal:
-    m = arm.mjx_model if mjx_model is None else mjx_model
+NOMINAL_METHODS = ("auto", "chain", "mjx")
+
+
+def make_nominal(arm: Arm, model=None, method: str = "mjx") -> Nominal:
+    """The nominal model of `arm`, or of `model` (a mujoco.MjModel, or an mjx.Model).
+
+    method "chain": the serial-chain algorithms of `chain.py` (needs a C model);
+    "mjx": MJX's general tree algorithms (default); "auto": chain where the model
+    is a serial hinge chain given as a C model, else MJX. Both give MuJoCo's qM
+    and qfrc_bias to round-off.
+    """
+    if method not in NOMINAL_METHODS:
+        raise ValueError(f"nominal method must be one of {NOMINAL_METHODS}, got {method!r}")
+    c_model = arm.mj_model if model is None else (model if isinstance(model, mujoco.MjModel) else None)
+    if method == "chain" and c_model is None:
+        raise ValueError("nominal method 'chain' needs a mujoco.MjModel, not an mjx.Model")
+    if method == "chain" or (method == "auto" and c_model is not None and chain.supported(c_model) is None):
+        dyn = chain.make_dynamics(c_model)
+        return Nominal(lambda q: dyn(q, jnp.zeros_like(q))[0], lambda q, dq: dyn(q, dq)[1], dyn)
+    if model is None:
+        m = arm.mjx_model
+    else:
+        m = mjx.put_model(model) if isinstance(model, mujoco.MjModel) else model
 
     def _pos(q):
         d = mjx.make_data(m).replace(qpos=q)

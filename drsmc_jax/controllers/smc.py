@@ -77,16 +77,17 @@ def _reach(c1, xi, k, phi, e1, e2, mode):
     return s, sw, c1 * e2 + xi * sw + k * s
 
 
-def _law_setup(arm, switch_mode: str, nominal_model):
+def _law_setup(arm, switch_mode: str, nominal_model, nominal_method: str):
     """What both sliding-mode laws close over: period, torque limit, nominal model."""
     if switch_mode not in SWITCH_MODES:
         raise ValueError(f"switch_mode must be one of {SWITCH_MODES}, got {switch_mode!r}")
-    return arm.dt, np.asarray(arm.rated_torque, np.float64), make_nominal(arm, nominal_model)
+    return arm.dt, np.asarray(arm.rated_torque, np.float64), make_nominal(arm, nominal_model, nominal_method)
 
 
 @register("smc")
-def make_smc(arm, *, td_eps: float = 0.0, switch_mode: str = "sign", nominal_model=None) -> Controller:
-    dt, u_max, nom = _law_setup(arm, switch_mode, nominal_model)
+def make_smc(arm, *, td_eps: float = 0.0, switch_mode: str = "sign", nominal_model=None,
+             nominal_method: str = "mjx") -> Controller:
+    dt, u_max, nom = _law_setup(arm, switch_mode, nominal_model, nominal_method)
 
     def init(p: SMCParams, q0):
         z = jnp.zeros_like(q0)
@@ -111,8 +112,9 @@ def make_smc(arm, *, td_eps: float = 0.0, switch_mode: str = "sign", nominal_mod
 
 
 @register("drsmc")
-def make_drsmc(arm, *, td_eps: float = 0.0, switch_mode: str = "sign", nominal_model=None) -> Controller:
-    dt, u_max, nom = _law_setup(arm, switch_mode, nominal_model)
+def make_drsmc(arm, *, td_eps: float = 0.0, switch_mode: str = "sign", nominal_model=None,
+               nominal_method: str = "mjx") -> Controller:
+    dt, u_max, nom = _law_setup(arm, switch_mode, nominal_model, nominal_method)
 
     def init(p: DRSMCParams, q0):
         e = eso_lib.ESOParams(p.beta1, p.beta2, p.beta3)

@@ -1,0 +1,66 @@
+"""Serial-chain dynamics (chain.py) against MuJoCo's C engine and MJX."""
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from drsmc_jax import chain, controllers
+from drsmc_jax import config as cfglib
+from drsmc_jax.loop import make_rollout
+from drsmc_jax.nominal import make_nominal
+from drsmc_jax.twin import twin_arm
+
+
+@pytest.mark.parametrize("which", ["arm", "twin"])
+def test_chain_matches_mujoco_c_mass_matrix_and_bias(arm, rng, which):
+    m = arm.mj_model if which == "arm" else twin_arm(arm).mj_model  # the twin: other masses, a payload
+    dyn = jax.jit(jax.vmap(chain.make_dynamics(m)))
+    q = rng.uniform(-3, 3, (16, m.nv))
+    dq = rng.uniform(-4, 4, (16, m.nv))
+    D, b = map(np.asarray, dyn(q, dq))
+    d = mujoco.MjData(m)
+    for i in range(16):
+        d.qpos[:], d.qvel[:] = q[i], dq[i]
+        mujoco.mj_forward(m, d)
+        M = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, d, M)
+        np.testing.assert_allclose(D[i], M, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(b[i], d.qfrc_bias, rtol=0, atol=1e-11)
+
+
+def test_chain_derivatives_match_mjx(arm, rng):
+    f_c = make_nominal(arm, method="chain").dynamics
+    f_m = make_nominal(arm, method="mjx").dynamics
+    q, dq, tq, tdq = (rng.uniform(-2, 2, arm.nj) for _ in range(4))
+    _, tan_c = jax.jvp(f_c, (q, dq), (tq, tdq))
+    _, tan_m = jax.jvp(f_m, (q, dq), (tq, tdq))
+    for a, b in zip(tan_c, tan_m):  # dD and d(C0 dq + G0) along the same direction
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-9)
+    assert np.max(np.abs(np.asarray(tan_c[1]))) > 1e-3  # the direction is not trivial
+
+
+def test_drsmc_with_chain_nominal_gives_the_same_closed_loop(arm, cfg):
+    sc, _ = cfglib.scenario_from_config(cfg, "square", arm)
+    out = []
+    for method in ("mjx", "chain"):
+        c = controllers.make("drsmc", arm, nominal_method=method)
+        run = jax.jit(make_rollout(arm, c, 120, record=("q", "tau_cmd")))
+        out.append(run(cfglib.default_gains(cfg, c, arm.nj), sc))
+    np.testing.assert_allclose(np.asarray(out[0].tau_cmd), np.asarray(out[1].tau_cmd), rtol=0, atol=1e-8)
+    np.testing.assert_allclose(np.asarray(out[0].q), np.asarray(out[1].q), rtol=0, atol=1e-12)
+
+
+def test_chain_refuses_what_it_cannot_do(arm):
+    tree = mujoco.MjModel.from_xml_string("""<mujoco><worldbody>
+      <body><joint type="hinge" axis="0 0 1"/><geom size=".1" mass="1"/>
+        <body pos="1 0 0"><joint type="hinge"/><geom size=".1" mass="1"/></body>
+        <body pos="0 1 0"><joint type="hinge"/><geom size=".1" mass="1"/></body>
+      </body></worldbody></mujoco>""")
+    assert "serial chain" in chain.supported(tree)
+    with pytest.raises(ValueError, match="serial chain"):
+        chain.make_dynamics(tree)
+    with pytest.raises(ValueError, match="nominal method must be one of"):
+        make_nominal(arm, method="fast")
+    with pytest.raises(ValueError, match="needs a mujoco.MjModel"):
+        make_nominal(arm, arm.mjx_model, method="chain")
