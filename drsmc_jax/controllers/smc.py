@@ -22,6 +22,7 @@ from drsmc_jax import eso as eso_lib
 from drsmc_jax import td as td_lib
 from drsmc_jax.controllers.base import Controller, Obs, register
 from drsmc_jax.controllers.common import SWITCH_MODES, check_positive, diff_filter, switch, td_params
+from drsmc_jax.linalg import spd_solve
 from drsmc_jax.nominal import make_nominal
 
 
@@ -131,7 +132,7 @@ def make_drsmc(arm, *, td_eps: float = 0.0, switch_mode: str = "sign", nominal_m
         bound = (zeta1 * p.sigma3 + zeta23 * p.f_u) * sw - zeta23 * p.f_l
         D, h = nom.dynamics(obs.q, z2)
         u = jnp.clip(D @ (v + td.q3 - z3 + bound) + h, -u_max, u_max)
-        b0u = jnp.linalg.solve(D, u - h)
+        b0u = spd_solve(D, u - h)  # D is SPD: unrolled Cholesky, no LAPACK call per step
         aux = {"z1": es.z[:, 0], "z2": z2, "z3": z3, "s": sv, "b0u": b0u,
                "q1": td.q1, "q2": td.q2, "q3": td.q3}
         return u, DRSMCState(td, es, b0u), aux
