@@ -25,6 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from drsmc_jax.linalg import expm
+
 
 class ESOParams(NamedTuple):
     beta1: jax.Array  # (nj,) 1/s
@@ -93,7 +95,7 @@ def discretise(p: ESOParams, h: float):
         jnp.concatenate([F, G, z(3, 2)], -1),
         jnp.concatenate([z(2, 3), z(2, 2), eye], -1),
         z(2, 7)], -2) * h
-    E = jax.vmap(lambda a: jax.scipy.linalg.expm(a, max_squarings=48))(aug)
+    E = expm(aug)  # scaling and squaring, products only (no LAPACK custom call)
     phi, ga, gb = E[:, :3, :3], E[:, :3, 3:5], E[:, :3, 5:7]
     phi = phi * t[:, :, None] / t[:, None, :]
     gam = jnp.concatenate([ga, gb[:, :, 1:2]], -1) * t[:, :, None]

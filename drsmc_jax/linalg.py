@@ -30,3 +30,23 @@ def spd_solve(A, b):
     for i in reversed(range(n)):  # L^T x = y
         x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, n)), jnp.zeros_like(b[i]))) / L[i][i]
     return jnp.stack(x)
+
+
+def expm(A, theta: float = 0.5, order: int = 12, max_squarings: int = 24):
+    """Matrix exponential of a small (..., n, n) `A` by scaling and squaring a Taylor
+    polynomial: only matrix products, no LAPACK call (the Pade form needs an LU
+    solve, the custom call that hung on the CPU). A is scaled by 2^-s so that its
+    1-norm is <= theta (truncation error <= theta^(order+1)/(order+1)! ~ 2e-14),
+    then squared s times; s is data, the loop is a fixed `max_squarings` long with
+    the surplus squarings masked, so it jits, vmaps and differentiates."""
+    norm = jnp.max(jnp.sum(jnp.abs(A), axis=-2), axis=-1)  # 1-norm
+    s = jnp.clip(jnp.ceil(jnp.log2(jnp.maximum(norm, 1e-300) / theta)), 0, max_squarings)
+    As = A / (2.0 ** s)[..., None, None]
+    eye = jnp.broadcast_to(jnp.eye(A.shape[-1], dtype=A.dtype), A.shape)
+    T, term = eye, eye
+    for k in range(1, order + 1):
+        term = term @ As / k
+        T = T + term
+    for k in range(max_squarings):
+        T = jnp.where((k < s)[..., None, None], T @ T, T)
+    return T

@@ -32,6 +32,7 @@ from drsmc_jax import controllers, eso as eso_lib, ga, objectives, signals
 from drsmc_jax.config import ConfigError, q0_from_config, sensor_from_config
 from drsmc_jax.io_util import save_npz_atomic
 from drsmc_jax.loop import Scenario, make_rollout
+from drsmc_jax.linalg import spd_solve
 from drsmc_jax.nominal import make_nominal
 
 ESO_FIELDS = ("beta1", "beta2", "beta3")
@@ -244,7 +245,7 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
         if controller == "drsmc":  # ESO input D0^-1 (u - C0 dq - G0) (Remark 2)
             def a_nom(y, dq, uu):
                 D, h = nom.dynamics(y, dq)
-                return jnp.linalg.solve(D, uu - h)
+                return spd_solve(D, uu - h)
             acc = jax.vmap(jax.vmap(a_nom))(tr.q_meas, tr.dq, u)
         else:
             acc = None

@@ -35,3 +35,18 @@ def test_spd_solve_derivatives_match_lapack_solve(rng):
     dg = jax.jvp(lambda a: g(a, b), (A,), (E,))[1]
     np.testing.assert_allclose(float(df), float(dg), rtol=1e-9)
     assert abs(float(dg)) > 1e-6
+
+
+def test_expm_matches_pade_over_six_decades_of_norm(rng):
+    from drsmc_jax.linalg import expm
+    for scale in (1e-4, 1e-2, 0.3, 1.0, 5.0, 30.0):
+        A = rng.normal(size=(8, 7, 7)) * scale / 7
+        ref = np.asarray(jax.vmap(jax.scipy.linalg.expm)(jnp.asarray(A)))
+        out = np.asarray(jax.jit(expm)(jnp.asarray(A)))
+        np.testing.assert_allclose(out, ref, rtol=1e-10, atol=1e-12 * max(1.0, np.abs(ref).max()))
+    # derivative along a direction, against the Pade form
+    A = jnp.asarray(rng.normal(size=(7, 7)))
+    E = jnp.asarray(rng.normal(size=(7, 7)))
+    d1 = jax.jvp(lambda a: jnp.sum(expm(a) ** 2), (A,), (E,))[1]
+    d2 = jax.jvp(lambda a: jnp.sum(jax.scipy.linalg.expm(a) ** 2), (A,), (E,))[1]
+    np.testing.assert_allclose(float(d1), float(d2), rtol=1e-9)
