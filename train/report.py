@@ -252,6 +252,17 @@ def render(res) -> str:
             for scen, keys in (("square", ("settling_time", "ess")), ("disturbance", ("M_pp", "M_a"))):
                 for where, d in ts.get(scen, {}).items():
                     L += [f"{scen}, {WHERE[where]}:", "", _spread_table(d, keys), ""]
+    L += ["## How the numbers are measured",
+          "- Tracking errors are e = q_d - q against the raw reference q_d, not against the tracking "
+          "differentiator's smoothed output: the TD's lag behind a moving reference (Eq. 5 steers towards q_d "
+          "at rest) counts against LADRC, SMC and DRSMC, while PID acts on q_d directly.",
+          "- Table 1 uses the first step of the square wave (t0 to t0 + half a period): t_r is the first time "
+          "90 % of the step is covered, t_s the time after which the joint stays within 2 % of the step, "
+          "'never' when it does not settle in that window; e_ss the mean |e| over the window's last 10 %.",
+          "- Table 2 and Fig. 14: M_p = max |e| after t1, M_p-p and M_a over the last (up to 10) whole "
+          "disturbance cycles (Fig. 14: windows of one reference period); means over the 6 joints.",
+          "- A claim is 'supported' when the ordering or threshold it states holds for these numbers; the "
+          "wording of each claim is the paper's, its test is written out in `train/report.py`.", ""]
     L += ["## Claims of Section 4, one by one", "", "| claim | where | verdict | numbers |", "|---|---|---|---|"]
     for c in cl:
         L.append(f"| {c['claim']} | {WHERE.get(c['where'], c['where'])} | "
