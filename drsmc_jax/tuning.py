@@ -446,20 +446,37 @@ def run_ga(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pat
 
 
 def select(stage: Stage, result: GAResult, *, top: int = 8, hall: int = 16, start_genes=None):
-    """Per joint, the best on the fixed validation scenarios among the final
-    population's `top` members, the last `hall` generations' bests and the
-    starting gains (so a noisy training draw never returns worse gains than the
-    start); returns genes (nj, d) of the assembled winner."""
+    """The tuned genes (nj, d), chosen on the fixed validation scenarios.
+
+    Candidates: the final population's `top` members per joint, the last `hall`
+    generations' bests and the starting gains. Each joint's best is assembled
+    into one set; because the joints are simulated together (a coupled arm),
+    that set is scored again as a whole, beside every candidate as it stands.
+    The pick is the lowest sum over joints of log J among the sets that are no
+    worse than the start on any joint (the start itself qualifies), so a noisy
+    training draw or an unlucky assembly never returns worse gains than the start.
+    """
     f = np.where(np.isfinite(result.fitness), result.fitness, np.inf)
     order = np.argsort(f, axis=0)[:top]  # (top, nj) member indices per joint
     cand = [np.take_along_axis(result.genes, order[:, :, None], axis=0), result.hall[-hall:]]
     if start_genes is not None:
         cand.append(np.asarray(start_genes)[None])
     cand = np.concatenate(cand, axis=0)  # (m, nj, d)
-    J = np.asarray(stage.evaluate(assemble(stage.base, stage.space, stage.space.decode(jnp.asarray(cand)))))
-    J = np.where(np.isfinite(J), J, np.inf)
-    pick = np.argmin(J, axis=0)
-    return cand[pick, np.arange(cand.shape[1])]
+
+    def score(genes):
+        J = np.asarray(stage.evaluate(assemble(stage.base, stage.space, stage.space.decode(jnp.asarray(genes)))))
+        return np.where(np.isfinite(J), J, np.inf)
+
+    J = score(cand)
+    assembled = cand[np.argmin(J, axis=0), np.arange(cand.shape[1])]
+    pool = np.concatenate([assembled[None], cand], axis=0)
+    Jp = np.concatenate([score(assembled[None]), J], axis=0)  # (m + 1, nj)
+    logsum = np.where(np.all(np.isfinite(Jp) & (Jp > 0), axis=1),
+                      np.sum(np.log(np.maximum(Jp, 1e-300)), axis=1), np.inf)
+    if start_genes is not None:
+        no_worse = np.all(Jp <= Jp[-1] * (1 + 1e-9), axis=1)  # pool[-1] is the start
+        logsum = np.where(no_worse, logsum, np.inf)
+    return pool[int(np.argmin(logsum))]
 
 
 def refine(stage: Stage, genes, settings: TuneSettings, *, progress: bool = True):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from drsmc_jax import config as cfglib
-from drsmc_jax import controllers, eso as eso_lib, objectives, tuning
+from drsmc_jax import controllers, eso as eso_lib, ga, objectives, tuning
 from drsmc_jax.gains import load_gains
 from drsmc_jax.loop import SensorConfig, make_rollout, stack_scenarios
 
@@ -166,3 +166,30 @@ def test_gradient_refinement_matches_fd_and_descends(arm):
     np.testing.assert_allclose(float(jnp.sum(grad * v)), float(fd), rtol=0.02)
     g1, before, after = tuning.refine(st, g0, s, progress=False)
     assert after < before
+
+
+def test_select_scores_the_assembled_set_as_a_whole():
+    """Two coupled 'joints': each joint's J is good only when both share a gain value.
+    Per joint the best members disagree, so their assembly is bad as a whole; select
+    must notice and return a set that is no worse than the start on either joint."""
+    from collections import namedtuple
+    P = namedtuple("P", ["x"])
+    space = ga.Space(("x",), np.zeros((2, 1)), np.ones((2, 1)), np.array([False]))
+
+    def evaluate(p):  # x: (m, 2); J_j = (x_j - target_j)^2 + 10 (x_0 - x_1)^2 + 0.01
+        x = np.asarray(p.x)
+        c = 10.0 * (x[:, 0] - x[:, 1]) ** 2
+        return np.stack([(x[:, 0] - 0.2) ** 2 + c, (x[:, 1] - 0.8) ** 2 + c], 1) + 0.01
+
+    st = tuning.Stage("toy", space, P(np.zeros(2)), None, evaluate, None, None)
+    # member A is good for joint 0 only at x=(0.2, 0.2), member B for joint 1 at (0.8, 0.8)
+    genes = np.array([[[0.2], [0.2]], [[0.8], [0.8]], [[0.5], [0.5]]])
+    res = tuning.GAResult(genes, evaluate(P(genes[..., 0])), np.zeros((1, 2)), genes[:1], 1, 0.0, 0.0)
+    start = np.array([[0.5], [0.5]])
+    out = tuning.select(st, res, top=3, hall=1, start_genes=start)
+    J_out = evaluate(P(out[None, :, 0]))[0]
+    J_start = evaluate(P(start[None, :, 0]))[0]
+    naive = np.array([[0.2], [0.8]])  # what a per-joint pick alone would assemble
+    assert np.all(evaluate(P(naive[None, :, 0]))[0] > J_start)  # the trap is real
+    assert np.all(J_out <= J_start + 1e-12)
+    np.testing.assert_allclose(out, start)  # here only the start is no worse on both joints
