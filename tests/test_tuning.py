@@ -193,3 +193,22 @@ def test_select_scores_the_assembled_set_as_a_whole():
     assert np.all(evaluate(P(naive[None, :, 0]))[0] > J_start)  # the trap is real
     assert np.all(J_out <= J_start + 1e-12)
     np.testing.assert_allclose(out, start)  # here only the start is no worse on both joints
+
+
+def test_pipeline_keeps_the_start_eso_where_the_tuned_one_hurts_the_closed_loop():
+    from collections import namedtuple
+    from train.pipeline import choose_eso
+    P = namedtuple("P", ["beta1", "kp"])
+    start = P(jnp.array([1.0, 1.0, 1.0]), jnp.array([5.0, 5.0, 5.0]))
+    tuned = P(jnp.array([2.0, 9.0, 2.0]), jnp.array([5.0, 5.0, 5.0]))
+
+    def evaluate(p):  # J_e per joint: beta1 = 2 helps every joint, 9 ruins joint 1
+        b = np.asarray(p.beta1)
+        return np.where(b == 9.0, 100.0, np.where(b == 2.0, 0.5, 1.0))
+
+    params, label, J = choose_eso(evaluate, start, tuned, ("beta1",))
+    np.testing.assert_allclose(params.beta1, [2.0, 1.0, 2.0])
+    assert "joints [0, 2]" in label and J.shape == (3, 3)
+    # where the tuned ESO helps everywhere, it is kept as it is
+    params, label, _ = choose_eso(evaluate, start, tuned._replace(beta1=jnp.array([2.0, 2.0, 2.0])), ("beta1",))
+    assert label == "J-tuned ESO" and np.all(np.asarray(params.beta1) == 2.0)
