@@ -445,6 +445,14 @@ def run_ga(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pat
                     time.perf_counter() - t0, n_eval / t_eval if t_eval > 0 else float("nan"))
 
 
+def log_score(J) -> np.ndarray:
+    """(m, nj) objectives -> (m,) sum over joints of log J (scale-free across joints);
+    inf where any joint is non-finite or not positive."""
+    J = np.asarray(J)
+    return np.where(np.all(np.isfinite(J) & (J > 0), axis=-1), np.sum(np.log(np.maximum(J, 1e-300)), axis=-1),
+                    np.inf)
+
+
 def select(stage: Stage, result: GAResult, *, top: int = 8, hall: int = 16, start_genes=None):
     """The tuned genes (nj, d), chosen on the fixed validation scenarios.
 
@@ -471,8 +479,7 @@ def select(stage: Stage, result: GAResult, *, top: int = 8, hall: int = 16, star
     assembled = cand[np.argmin(J, axis=0), np.arange(cand.shape[1])]
     pool = np.concatenate([assembled[None], cand], axis=0)
     Jp = np.concatenate([score(assembled[None]), J], axis=0)  # (m + 1, nj)
-    logsum = np.where(np.all(np.isfinite(Jp) & (Jp > 0), axis=1),
-                      np.sum(np.log(np.maximum(Jp, 1e-300)), axis=1), np.inf)
+    logsum = log_score(Jp)
     if start_genes is not None:
         no_worse = np.all(Jp <= Jp[-1] * (1 + 1e-9), axis=1)  # pool[-1] is the start
         logsum = np.where(no_worse, logsum, np.inf)

@@ -35,8 +35,7 @@ def choose_eso(evaluate, start, tuned, fields):
     mix = start._replace(**{f: jnp.where(keep, jnp.asarray(getattr(tuned, f)), jnp.asarray(getattr(start, f)))
                             for f in fields})
     J = np.concatenate([J2, np.asarray(evaluate(stack(mix)))], 0)
-    logsum = np.where(np.all(np.isfinite(J) & (J > 0), 1), np.sum(np.log(np.maximum(J, 1e-300)), 1), np.inf)
-    i = int(np.argmin(logsum))
+    i = int(np.argmin(tuning.log_score(J)))
     mixed = (f"J-tuned ESO on joints {np.flatnonzero(keep).tolist()}, start ESO elsewhere" if keep.any()
              else "start ESO (the tuned one helps no joint)")
     label = ("start ESO", "J-tuned ESO", mixed)[i]

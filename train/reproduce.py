@@ -37,6 +37,7 @@ from drsmc_jax import config as cfglib
 from drsmc_jax import controllers, evaluate, robust, tuning
 from drsmc_jax.controllers.base import combine
 from drsmc_jax.gains import load_gains
+from drsmc_jax.loop import stack_scenarios
 from drsmc_jax.twin import twin_actuator, twin_arm
 from train import pipeline, report, tuning_cli
 from train.common import fail
@@ -128,16 +129,14 @@ class Evaluator:
             if "dist_freq" in c:  # Fig. 14: windows of one reference period, whatever the disturbance's
                 s["dist_freq"] = c["dist_freq"]
                 s["metric_cycle_s"] = 1.0 / float(s.get("freq", 1.0))
-            ccfg = copy.deepcopy(cfg)
-            ccfg["scenario"][scenario_name] = s
+            ccfg = {**cfg, "scenario": {**cfg["scenario"], scenario_name: s}}  # only this scenario differs
             sc, T = cfglib.scenario_from_config(ccfg, scenario_name, arm, jax.random.PRNGKey(c["noise"]))
             scs.append(sc)
             sc_cfgs.append(s)
-        stack = lambda xs: jax.tree_util.tree_map(lambda *v: jnp.stack(v), *xs)
         idx = jnp.asarray([NAMES.index(c["ctrl"]) for c in cases])
-        params = tuple(stack([gains_by_seed[c["tseed"]][n] for c in cases]) for n in NAMES)
+        params = tuple(stack_scenarios([gains_by_seed[c["tseed"]][n] for c in cases]) for n in NAMES)  # a pytree stack
         pl = jax.tree_util.tree_map(lambda x: jnp.asarray(x[np.asarray([c["plant"] for c in cases])]), plants)
-        tr = jax.block_until_ready(self._fn(T, where)((idx, params), stack(scs), pl))
+        tr = jax.block_until_ready(self._fn(T, where)((idx, params), stack_scenarios(scs), pl))
         per = []
         for i, s in enumerate(sc_cfgs):
             m = evaluate.scenario_metrics(jax.tree_util.tree_map(lambda x: x[i], tr), s, arm.dt)
