@@ -1,21 +1,28 @@
-"""Third-order linear extended state observer (Eq. 9), one per joint.
+"""Third-order linear extended state observer (Eq. 9), one per joint, in discrete form.
 
+Eq. 9 observes x = (q, dq, x3) of q'' = b0u + x3 from y = q:
     e = z1 - y;  z1' = z2 - b1 e;  z2' = z3 - b2 e + b0u;  z3' = -b3 e
-
 `b0u` is the known input acceleration: b0 * u for the model-free LADRC, or
 D0^-1 (u - C0 dq - G0) when the nominal model is taken out of the extended
 state (Remark 2), as DRSMC does.
 
-Discretisation: Eq. 9 integrated exactly over each period with u held (the
-actuator holds it: zero-order hold) and y interpolated linearly between its
-last two samples (first-order hold),
-    z_k = Phi z_{k-1} + Gu b0u_{k-1} + Gy0 y_{k-1} + Gy1 (y_k - y_{k-1}),
-Phi = expm(F h), the G terms from one expm of an augmented matrix. Its poles
-are exp(lambda h) for the continuous poles lambda, so every gain set that
-meets Remark 1's condition is stable at 1 kHz whatever its bandwidth (forward
-Euler goes unstable once omega_o h exceeds about 2 with bandwidth gains, well
-inside what a tuner explores). Holding y instead of interpolating it would
-bias the estimates in proportion to the joint velocity.
+Discrete form: the observer's plant model sampled exactly with b0u held over the
+period (the actuator holds it) and x3 constant,
+    x_k = Ad x_{k-1} + Bd b0u_{k-1},  Ad = [[1, h, h^2/2], [0, 1, h], [0, 0, 1]],
+    Bd = [h^2/2, h, 0],  y = x_1,
+observed in current form (predict, then correct with the newest sample):
+    xbar = Ad z + Bd b0u_{k-1};  z = xbar + L (y_k - xbar_1).
+The model is exact for constant x3, so z3 has no bias (sampling Eq. 9 itself with
+y interpolated linearly biased z3 in proportion to the acceleration). L puts the
+poles of the error dynamics (I - L C) Ad at exp(lambda_i h), lambda_i the roots of
+s^3 + b1 s^2 + b2 s + b3: every gain set meeting Remark 1 is stable and keeps its
+bandwidth at any omega_o h (forward Euler of Eq. 9 goes unstable once omega_o h
+exceeds about 2 with bandwidth gains, well inside what a tuner explores).
+
+The state is kept in error form (z1 - y_last, z2, z3, y_last): the update only
+sees the increment y - y_last and small estimate errors, so float32 never
+subtracts numbers of the size of beta3 h y (that cancellation read a constant
+y = 0.785 rad as a disturbance of 0.125 rad/s^2 at omega_o = 1000).
 """
 from __future__ import annotations
 
@@ -35,10 +42,17 @@ class ESOParams(NamedTuple):
 
 
 class ESOState(NamedTuple):
-    z: jax.Array  # (nj, 3) estimates of q, dq and the total disturbance x3
-    y_prev: jax.Array  # (nj,) last measurement
-    phi: jax.Array  # (nj, 3, 3) transition (constant over a rollout)
-    gam: jax.Array  # (nj, 3, 3) input matrix for [b0u_{k-1}, y_{k-1}, y_k - y_{k-1}]
+    eps: jax.Array  # (nj,) z1 - y_last
+    z2: jax.Array  # (nj,) velocity estimate
+    z3: jax.Array  # (nj,) total disturbance estimate x3
+    y_last: jax.Array  # (nj,) last measurement
+    gain: jax.Array  # (nj, 3) current-form gains L (constant over a rollout)
+    h: jax.Array  # (nj,) sampling period
+
+    @property
+    def z(self):
+        """(nj, 3) estimates [z1, z2, z3] of q, dq and x3."""
+        return jnp.stack([self.y_last + self.eps, self.z2, self.z3], -1)
 
 
 def bandwidth_betas(omega_o):
@@ -62,57 +76,62 @@ def check(p: ESOParams, who: str) -> None:
             f"beta3={np.asarray(p.beta3).tolist()})")
 
 
-def _continuous(p: ESOParams):
-    """F (nj,3,3) and G (nj,3,2) of z' = F z + G [b0u, y]."""
-    b1, b2, b3 = p.beta1, p.beta2, p.beta3
-    z = jnp.zeros_like(b1)
-    o = jnp.ones_like(b1)
-    F = jnp.stack([jnp.stack([-b1, o, z], -1), jnp.stack([-b2, z, o], -1), jnp.stack([-b3, z, z], -1)], -2)
-    G = jnp.stack([jnp.stack([z, b1], -1), jnp.stack([o, b2], -1), jnp.stack([z, b3], -1)], -2)
-    return F, G
+def gains(p: ESOParams, h: float):
+    """Current-form gains L (..., 3) with eig((I - L C) Ad) = exp(lambda_i h).
 
-
-def discretise(p: ESOParams, h: float):
-    """Phi (nj,3,3) and Gamma (nj,3,3) for inputs [b0u (held), y_{k-1}, y_k - y_{k-1}].
-
-    For z' = F z + G w with w(s) = w0 + (w1 - w0) s / h over one period,
-    expm([[F, G, 0], [0, 0, I/h], [0, 0, 0]] h) = [[Phi, Ga, Gb], ...] and
-    z(h) = Phi z0 + Ga w0 + Gb (w1 - w0); u's slope is zero (held).
+    The discrete characteristic polynomial phi(z) = prod (z - exp(lambda_i h)) is
+    the one of Phi = expm(F h), F = [[-b1, 1, 0], [-b2, 0, 1], [-b3, 0, 0]] Eq. 9's
+    error matrix (no root finding). Ad = I + N with N^3 = 0, so Ackermann's
+    phi(Ad) = d3 I + d2 N + d1 N^2 needs only phi's Taylor coefficients at z = 1,
+    phi(1 + w) = w^3 + d1 w^2 + d2 w + d3, the characteristic polynomial of
+    M = Phi - I. Taking them from M rather than 1 + a1 + a2 + a3 from Phi's avoids
+    a cancellation: d3 ~ (omega_o h)^3 is small where the poles are near 1.
+    L' = phi(Ad) O^-1 e3 = [d1, (d2 - d3/2)/h, d3/h^2] places eig(Ad - L' C);
+    the error of the current form, (I - L C) Ad, is similar to Ad - Ad L C, so
+    L = Ad^-1 L'.
     """
-    F, G = _continuous(p)
+    b1, b2, b3 = (jnp.asarray(b) for b in p)
+    dt = jnp.result_type(b1, b2, b3, float)
+    b1, b2, b3 = (b.astype(dt) for b in (b1, b2, b3))
     # Similarity T = diag(1, s, s^2) with s = max(b1, b2^1/2, b3^1/3) bounds every
     # entry of T^-1 F T by s (b3 alone is w^3 for bandwidth gains), so expm needs
-    # few squarings and float32 keeps its accuracy for any gain set.
-    sc = jnp.maximum(jnp.maximum(jnp.abs(p.beta1), jnp.sqrt(jnp.abs(p.beta2))), jnp.cbrt(jnp.abs(p.beta3)))
+    # few squarings and float32 keeps its accuracy for any gain set; the
+    # characteristic polynomial does not change under a similarity.
+    sc = jnp.maximum(jnp.maximum(jnp.abs(b1), jnp.sqrt(jnp.abs(b2))), jnp.cbrt(jnp.abs(b3)))
     sc = jnp.maximum(sc, 1.0)
-    t = jnp.stack([jnp.ones_like(sc), sc, sc * sc], -1)  # (nj, 3)
-    F = F * t[:, None, :] / t[:, :, None]
-    G = G / t[:, :, None]
-    nj = F.shape[0]
-    z = lambda r, c: jnp.zeros((nj, r, c), F.dtype)
-    eye = jnp.broadcast_to(jnp.eye(2, dtype=F.dtype) / h, (nj, 2, 2))
-    aug = jnp.concatenate([
-        jnp.concatenate([F, G, z(3, 2)], -1),
-        jnp.concatenate([z(2, 3), z(2, 2), eye], -1),
-        z(2, 7)], -2) * h
-    E = expm(aug)  # scaling and squaring, products only (no LAPACK custom call)
-    phi, ga, gb = E[:, :3, :3], E[:, :3, 3:5], E[:, :3, 5:7]
-    phi = phi * t[:, :, None] / t[:, None, :]
-    gam = jnp.concatenate([ga, gb[:, :, 1:2]], -1) * t[:, :, None]
-    return phi, gam
+    z = jnp.zeros_like(sc)
+    Fs = jnp.stack([jnp.stack([-b1, sc, z], -1),
+                    jnp.stack([-b2 / sc, z, sc], -1),
+                    jnp.stack([-b3 / (sc * sc), z, z], -1)], -2)
+    M = expm(Fs * h) - jnp.eye(3, dtype=dt)  # scaling and squaring, products only (no LAPACK call)
+    tr = M[..., 0, 0] + M[..., 1, 1] + M[..., 2, 2]
+    tr2 = jnp.sum(M * jnp.swapaxes(M, -1, -2), (-2, -1))  # tr(M @ M)
+    det = (M[..., 0, 0] * (M[..., 1, 1] * M[..., 2, 2] - M[..., 1, 2] * M[..., 2, 1])
+           - M[..., 0, 1] * (M[..., 1, 0] * M[..., 2, 2] - M[..., 1, 2] * M[..., 2, 0])
+           + M[..., 0, 2] * (M[..., 1, 0] * M[..., 2, 1] - M[..., 1, 1] * M[..., 2, 0]))
+    d1, d2, d3 = -tr, 0.5 * (tr * tr - tr2), -det
+    return jnp.stack([d1 - d2 + d3, (d2 - 1.5 * d3) / h, d3 / (h * h)], -1)
 
 
 def eso_init(p: ESOParams, y0, h: float) -> ESOState:
-    phi, gam = discretise(p, h)
-    z = jnp.stack([y0, jnp.zeros_like(y0), jnp.zeros_like(y0)], -1)
-    return ESOState(z, y0, phi, gam)
+    """z = (y0, 0, 0); the gains are computed here, once per rollout."""
+    y0 = jnp.asarray(y0)
+    L = gains(p, h).astype(y0.dtype)
+    zero = jnp.zeros_like(y0)
+    return ESOState(zero, zero, zero, y0, L, jnp.full_like(y0, h))
 
 
 def eso_update(s: ESOState, b0u_prev, y) -> ESOState:
-    """Advance one period: b0u_prev held over it, y interpolated from y_prev to y."""
-    inp = jnp.stack([b0u_prev, s.y_prev, y - s.y_prev], -1)
-    z = jnp.einsum("jab,jb->ja", s.phi, s.z) + jnp.einsum("jab,jb->ja", s.gam, inp)
-    return ESOState(z, y, s.phi, s.gam)
+    """Advance one period (b0u_prev held over it) and correct with the new sample y."""
+    h = s.h
+    a = s.z3 + b0u_prev  # predicted acceleration over the period
+    # y - xbar_1 in increments: xbar_1 - y_last = eps + h z2 + h^2/2 a
+    innov = (y - s.y_last) - (s.eps + h * s.z2 + 0.5 * h * h * a)
+    l1, l2, l3 = s.gain[..., 0], s.gain[..., 1], s.gain[..., 2]
+    return ESOState((l1 - 1.0) * innov,  # z1_new - y = xbar_1 + l1 innov - y
+                    s.z2 + h * a + l2 * innov,
+                    s.z3 + l3 * innov,
+                    y, s.gain, s.h)
 
 
 def error_bound_sigma3(omega_o, M):

@@ -45,59 +45,50 @@ def expm(A):
     return E
 
 
-def eso_discrete(b1, b2, b3, h, terms=80):
-    """Eq. 9 over one period, u held, y linear between samples:
-    z_k = Phi z + Gu u + Gy0 y_{k-1} + Gy1 (y_k - y_{k-1}), by power series
-    Phi = sum (Fh)^k/k!, S0 = int_0^h e^{Fs} ds = sum F^k h^(k+1)/(k+1)!,
-    S1 = int_0^h e^{F(h-s)} s/h ds = sum F^k h^(k+1)/(k+2)!, in coordinates
-    scaled by diag(1, b1, b1^2) so the series converge quickly."""
-    from math import factorial
-    F = np.array([[-b1, 1, 0], [-b2, 0, 1], [-b3, 0, 0]], float)
-    L = np.array([b1, b2, b3], float)
-    B = np.array([0.0, 1.0, 0.0])
-    sc = max(abs(b1), abs(b2) ** 0.5, abs(b3) ** (1 / 3), 1.0)
-    T = np.diag([1.0, sc, sc * sc])
-    Ti = np.diag([1.0, 1 / sc, 1 / sc ** 2])
-    Fs = Ti @ F @ T
-    Phi, S0, S1 = np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 3))
-    P = np.eye(3)  # (Fs h)^k
-    for k in range(terms):
-        Phi += P / factorial(k)
-        S0 += P * h / factorial(k + 1)
-        S1 += P * h / factorial(k + 2)
-        P = P @ (Fs * h)
-    return T @ Phi @ Ti, T @ S0 @ Ti @ B, T @ S0 @ Ti @ L, T @ S1 @ Ti @ L
+def eso_model(h):
+    """Ad, Bd, C of the ESO's plant model q'' = b0u + x3 (x3 constant), b0u held over h."""
+    Ad = np.array([[1.0, h, h * h / 2], [0.0, 1.0, h], [0.0, 0.0, 1.0]])
+    return Ad, np.array([h * h / 2, h, 0.0]), np.array([1.0, 0.0, 0.0])
+
+
+def _charpoly3(A):
+    """[a1, a2, a3] of det(zI - A) = z^3 + a1 z^2 + a2 z + a3 (principal minors)."""
+    m2 = sum(A[i, i] * A[j, j] - A[i, j] * A[j, i] for i, j in ((0, 1), (0, 2), (1, 2)))
+    return np.array([-np.trace(A), m2, -np.linalg.det(A)])
+
+
+def eso_gains(b1, b2, b3, h):
+    """Current-form gains L with eig((I - L C) Ad) = exp(lambda h), lambda = numpy.roots of
+    s^3 + b1 s^2 + b2 s + b3: the coefficients of det(zI - (I - L C) Ad) are affine in L
+    (a rank-one update of Ad), so L comes from one 3x3 linear solve (in L scaled by
+    diag(1, 1/h, 1/h^2) so the system is O(1))."""
+    target = np.poly(np.exp(np.roots([1.0, b1, b2, b3]) * h)).real[1:]
+    Ad, _, C = eso_model(h)
+    S = np.array([1.0, 1 / h, 1 / h ** 2])
+    coeffs = lambda l: _charpoly3((np.eye(3) - np.outer(S * l, C)) @ Ad)
+    c0 = coeffs(np.zeros(3))
+    J = np.stack([coeffs(e) - c0 for e in np.eye(3)], 1)
+    return S * np.linalg.solve(J, target - c0)
+
+
+class ScalarESO:
+    """The discrete ESO for one joint: xbar = Ad z + Bd b0u_prev; z = xbar + L (y - C xbar)."""
+
+    def __init__(self, b1, b2, b3, h, y0):
+        self.Ad, self.Bd, self.C = eso_model(h)
+        self.L = eso_gains(b1, b2, b3, h)
+        self.z = np.array([y0, 0.0, 0.0])
+
+    def step(self, b0u_prev, y):
+        xbar = self.Ad @ self.z + self.Bd * b0u_prev
+        self.z = xbar + self.L * (y - self.C @ xbar)
+        return self.z
 
 
 def eso_run(b1, b2, b3, h, y_seq, b0u_seq, y0):
-    """The discrete ESO for one joint, inputs b0u_{k-1} and y_{k-1} -> y_k."""
-    Phi, Gu, Gy0, Gy1 = eso_discrete(b1, b2, b3, h)
-    z = np.array([y0, 0.0, 0.0])
-    y_prev = y0
-    out = []
-    for k, y in enumerate(y_seq):
-        u_prev = b0u_seq[k - 1] if k > 0 else 0.0
-        z = Phi @ z + Gu * u_prev + Gy0 * y_prev + Gy1 * (y - y_prev)
-        y_prev = y
-        out.append(z.copy())
-    return np.array(out)
-
-
-def eso_euler_fine(b1, b2, b3, h, y_seq, b0u_seq, y0, n_sub=2000):
-    """Eq. 9 by forward Euler with n_sub substeps per period (u held, y linear between samples)."""
-    z = np.array([y0, 0.0, 0.0])
-    dt = h / n_sub
-    y_prev = y0
-    out = []
-    for k, y in enumerate(y_seq):
-        u = b0u_seq[k - 1] if k > 0 else 0.0
-        for i in range(n_sub):
-            yi = y_prev + (y - y_prev) * (i + 0.5) / n_sub
-            e = z[0] - yi
-            z = z + dt * np.array([z[1] - b1 * e, z[2] - b2 * e + u, -b3 * e])
-        y_prev = y
-        out.append(z.copy())
-    return np.array(out)
+    """ScalarESO over a sequence: inputs b0u_{k-1} (0 at k = 0) and y_k -> z_k."""
+    e = ScalarESO(b1, b2, b3, h, y0)
+    return np.array([e.step(b0u_seq[k - 1] if k > 0 else 0.0, y).copy() for k, y in enumerate(y_seq)])
 
 
 class MjDyn:
@@ -133,18 +124,12 @@ class ScalarTD:
         return self.s[0], self.s[1], self.s[3]
 
 
-class ScalarESO:
-    def __init__(self, b1, b2, b3, h, y0):
-        self.P, self.Gu, self.G0, self.G1 = eso_discrete(b1, b2, b3, h)
-        self.z, self.y_prev = np.array([y0, 0.0, 0.0]), y0
-
-    def step(self, b0u_prev, y):
-        self.z = self.P @ self.z + self.Gu * b0u_prev + self.G0 * self.y_prev + self.G1 * (y - self.y_prev)
-        self.y_prev = y
-        return self.z
+def friction_ff(kf, fc1, fc2, v):
+    """tau_fw: Eq. 28 at the reference velocity, sgn smoothed at 0.01 rad/s."""
+    return kf * (fc1 * np.tanh(v / 0.01) + fc2 * v)
 
 
-def law_run(name, p, y_seq, qd_seq, h, umax, dyn):
+def law_run(name, p, y_seq, qd_seq, h, umax, dyn, fc1, fc2):
     """LADRC / SMC / DRSMC laws step by step for all joints (p: dict of per-joint arrays)."""
     T, nj = y_seq.shape
     tds = [ScalarTD(p["r0"][j], p["h0"][j], p["c"][j], p["r1"][j], p["c2"][j], h, y_seq[0, j]) for j in range(nj)]
@@ -159,7 +144,8 @@ def law_run(name, p, y_seq, qd_seq, h, umax, dyn):
         if name == "ladrc":
             z = np.array([e.step(p["b0"][j] * u_prev[j], y[j]) for j, e in enumerate(esos)])
             u0 = p["kp"] * (q1 - z[:, 0]) + p["kd"] * (q2 - z[:, 1]) + q3
-            u = np.clip((u0 - z[:, 2]) / p["b0"], -umax, umax)
+            fw = friction_ff(p["kf"], fc1, fc2, q2)
+            u = np.clip((u0 - z[:, 2]) / p["b0"] + fw, -umax, umax)
         elif name == "smc":
             if k > 0:
                 a = h / (p["tf"] + h)
@@ -168,7 +154,8 @@ def law_run(name, p, y_seq, qd_seq, h, umax, dyn):
             s = p["c1"] * e1 + e2
             sw = np.array([sat_sgn(s[j], p["phi"][j]) for j in range(nj)])
             D, hb = dyn(y, dq)
-            u = np.clip(D @ (p["c1"] * e2 + q3 + p["xi"] * sw + p["k"] * s) + hb, -umax, umax)
+            fw = friction_ff(p["kf"], fc1, fc2, q2)
+            u = np.clip(D @ (p["c1"] * e2 + q3 + p["xi"] * sw + p["k"] * s) + hb + fw, -umax, umax)
         else:
             z = np.array([e.step(b0u_prev[j], y[j]) for j, e in enumerate(esos)])
             e1, e2 = q1 - y, q2 - z[:, 1]
@@ -179,8 +166,9 @@ def law_run(name, p, y_seq, qd_seq, h, umax, dyn):
             fc = (zeta1 * p["sigma3"] + zeta23 * p["f_u"]) * sw - zeta23 * p["f_l"]
             D, hb = dyn(y, z[:, 1])
             v = p["c1"] * e2 + q3 + p["xi"] * sw + p["k"] * s - z[:, 2] + fc
-            u = np.clip(D @ v + hb, -umax, umax)
-            b0u_prev = np.linalg.solve(D, u - hb)
-        u_prev, y_prev = u, y.copy()
+            fw = friction_ff(p["kf"], fc1, fc2, q2)
+            u = np.clip(D @ v + hb + fw, -umax, umax)
+            b0u_prev = np.linalg.solve(D, u - hb - fw)
+        u_prev, y_prev = (u - fw if name == "ladrc" else u), y.copy()
         out.append(u)
     return np.array(out)
