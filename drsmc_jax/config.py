@@ -16,7 +16,7 @@ from drsmc_jax.plant import Arm, load_arm
 
 DEFAULT_CONFIG = pathlib.Path(__file__).resolve().parents[1] / "configs" / "default.toml"
 SCENARIO_KEYS = {"horizon_s", "form", "amp_deg", "freq", "t0", "dist_tq_frac", "dist_freq", "dist_t1",
-                 "dist_const", "phase", "offset_deg"}
+                 "dist_const", "phase", "offset_deg", "ref_ff"}
 
 
 FREE_TABLES = ("scenario", "gains", "tune.bounds")  # users may add entries here
@@ -121,7 +121,8 @@ def scenario_from_config(cfg: dict, name: str, arm: Arm, key=None) -> tuple[Scen
     try:
         ref = signals.make_reference(nj, sc.get("form", "square"), amp_deg=sc.get("amp_deg", 15.0),
                                      freq=sc.get("freq", 0.5), phase=sc.get("phase", 0.0),
-                                     t0=sc.get("t0", 0.0), offset_deg=sc.get("offset_deg", 0.0))
+                                     t0=sc.get("t0", 0.0), offset_deg=sc.get("offset_deg", 0.0),
+                                     ff=bool(sc.get("ref_ff", False)))
     except ValueError as exc:
         raise ConfigError(f"config [scenario.{name}]: {exc}") from exc
     q0 = q0_from_config(cfg, arm)
@@ -134,11 +135,40 @@ def scenario_from_config(cfg: dict, name: str, arm: Arm, key=None) -> tuple[Scen
     return Scenario(ref, dist, key, jnp.asarray(q0, ref.offset.dtype)), horizon
 
 
-def default_gains(cfg: dict, ctrl, nj: int):
+def auto_r0(cfg: dict, arm: Arm) -> np.ndarray:
+    """The TD's r0 sized from rated torque and the nominal D(q0) (td.size_r0)."""
+    from drsmc_jax import td
+    from drsmc_jax.nominal import make_nominal
+    q0 = q0_from_config(cfg, arm)
+    D = np.asarray(make_nominal(arm).mass_matrix(jnp.asarray(q0)))
+    try:
+        return td.size_r0(arm.rated_torque, np.diag(D), float(cfg["arm"].get("r0_frac", 0.8)))
+    except ValueError as exc:
+        raise ConfigError(f"config field 'arm.r0_frac': {exc}") from exc
+
+
+def gains_table(cfg: dict, name: str, arm: Arm) -> dict:
+    """[gains.<name>] with r0 = "auto" resolved to per-joint numbers."""
+    g = cfg.get("gains", {}).get(name)
+    if g is None:
+        raise ConfigError(f"config has no [gains.{name}] table")
+    g = dict(g)
+    if isinstance(g.get("r0"), str):
+        if g["r0"] != "auto":
+            raise ConfigError(f"config field 'gains.{name}.r0' must be numbers or \"auto\", got {g['r0']!r}")
+        g["r0"] = auto_r0(cfg, arm).tolist()
+    return g
+
+
+def default_gains(cfg: dict, ctrl, nj: int, arm: Arm | None = None):
     from drsmc_jax.controllers import params_from_dict
     g = cfg.get("gains", {}).get(ctrl.name)
     if g is None:
         raise ConfigError(f"config has no [gains.{ctrl.name}] table")
+    if isinstance(g.get("r0"), str):
+        if arm is None:
+            arm = arm_from_config(cfg)
+        g = gains_table(cfg, ctrl.name, arm)
     try:
         return params_from_dict(ctrl, g, nj)
     except ValueError as exc:

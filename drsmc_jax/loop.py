@@ -17,8 +17,8 @@ import numpy as np
 from drsmc_jax import actuator as actuator_lib
 from drsmc_jax.controllers.base import Controller, Obs
 from drsmc_jax.plant import Arm, PlantState, physics_step
-from drsmc_jax.signals import (DEG, Disturbance, Reference, disturbance_value, reference_value,
-                               sensor_init, sensor_read)
+from drsmc_jax.signals import (DEG, Disturbance, Reference, disturbance_value, reference_derivatives,
+                               reference_value, sensor_init, sensor_read)
 
 
 class Scenario(NamedTuple):
@@ -39,6 +39,8 @@ class Trace(NamedTuple):
     dq: jax.Array | None  # true joint velocities
     q_meas: jax.Array | None  # measured angles the controller saw
     q_ref: jax.Array | None  # desired angles q_d
+    q_law: jax.Array | None  # the law's own reference (TD output ~q_d, or q_d): e1 = q_law - q_meas (Eq. 15)
+    dq_law: jax.Array | None  # its velocity
     tau_cmd: jax.Array | None  # controller output
     tau: jax.Array | None  # applied motor torque (after the actuator)
     dist: jax.Array | None  # external disturbance torque
@@ -46,7 +48,7 @@ class Trace(NamedTuple):
     diverged: jax.Array  # () bool
 
 
-ALL_FIELDS = ("q", "dq", "q_meas", "q_ref", "tau_cmd", "tau", "dist", "aux")
+ALL_FIELDS = ("q", "dq", "q_meas", "q_ref", "q_law", "dq_law", "tau_cmd", "tau", "dist", "aux")
 
 
 class Reducer(NamedTuple):
@@ -74,7 +76,9 @@ def _make_step(arm, controller, sensor, actuator, q_bound, dq_bound, mjx_model):
         t = k * dt
         q_meas, ss = sensor_read(ss, ps.qpos, noise_rad, k)
         q_ref = reference_value(scenario.ref, t)
-        tau_cmd, cs, aux = controller.update(params, cs, Obs(t, k, q_meas, q_ref))
+        dq_ref, ddq_ref = reference_derivatives(scenario.ref, t)
+        tau_cmd, cs, aux = controller.update(params, cs, Obs(t, k, q_meas, q_ref, dq_ref, ddq_ref,
+                                                             scenario.ref.ff))
         tau, as_ = act.apply(as_, tau_cmd, ps.qvel)
         cmd_ok = jnp.all(jnp.isfinite(tau_cmd))
         tau = jnp.where(jnp.isfinite(tau), tau, 0.0)
@@ -84,8 +88,8 @@ def _make_step(arm, controller, sensor, actuator, q_bound, dq_bound, mjx_model):
                 & jnp.all(jnp.abs(new.qpos - q0) <= q_bound) & jnp.all(jnp.abs(new.qvel) <= dq_bound))
         div = div | bad
         new = jax.tree_util.tree_map(lambda a, b: jnp.where(div, a, b), ps, new)
-        rec = dict(q=ps.qpos, dq=ps.qvel, q_meas=q_meas, q_ref=q_ref, tau_cmd=tau_cmd, tau=tau,
-                   dist=dist, aux=aux)
+        rec = dict(q=ps.qpos, dq=ps.qvel, q_meas=q_meas, q_ref=q_ref, q_law=aux.get("ref", q_ref),
+                   dq_law=aux.get("dref", dq_ref), tau_cmd=tau_cmd, tau=tau, dist=dist, aux=aux)
         return (new, cs, ss, as_, div), rec
 
     return init, step

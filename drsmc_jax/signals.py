@@ -26,6 +26,11 @@ class Reference(NamedTuple):
     (so a step up at t0 and back down at t0 + 1/(2 freq)). sine: amp sin(2 pi .).
     triangle: zero-mean triangle of peak amp, in phase with the sine. smooth_step: a C1 ramp to amp over
     1/freq seconds. hold: offset only.
+
+    ff: 1 where the laws take the reference's own derivatives (reference
+    feed-forward, for smooth references whose derivatives are known), 0 where
+    the tracking differentiator generates them (the paper's way, right for
+    steps). Data, not a static switch, so one compiled rollout serves both.
     """
     offset: jax.Array  # (nj,) rad
     amp: jax.Array  # (nj,) rad
@@ -33,6 +38,7 @@ class Reference(NamedTuple):
     phase: jax.Array  # (nj,) cycles
     t0: jax.Array  # (nj,) s
     form: jax.Array  # (nj,) int, FORMS
+    ff: jax.Array  # (nj,) 0/1, reference feed-forward
 
 
 def reference_value(ref: Reference, t) -> jax.Array:
@@ -51,13 +57,32 @@ def reference_value(ref: Reference, t) -> jax.Array:
     return ref.offset + ref.amp * wave
 
 
+def reference_derivatives(ref: Reference, t) -> tuple[jax.Array, jax.Array]:
+    """Analytic dq_d/dt and d^2q_d/dt^2 (zero for steps and holds; the triangle's
+    acceleration is zero between its corners)."""
+    tau = t - ref.t0
+    on = tau >= 0
+    x = tau * ref.freq + ref.phase
+    w = 2 * jnp.pi * ref.freq
+    d_sine = jnp.where(on, w * jnp.cos(2 * jnp.pi * x), 0.0)
+    dd_sine = jnp.where(on, -w * w * jnp.sin(2 * jnp.pi * x), 0.0)
+    d_tri = jnp.where(on, 4.0 * ref.freq * jnp.sign(jnp.cos(2 * jnp.pi * x)), 0.0)
+    s = jnp.clip(tau * ref.freq, 0.0, 1.0)
+    inside = (tau * ref.freq > 0) & (tau * ref.freq < 1)
+    d_smooth = jnp.where(inside, 6.0 * s * (1.0 - s) * ref.freq, 0.0)
+    dd_smooth = jnp.where(inside, (6.0 - 12.0 * s) * ref.freq * ref.freq, 0.0)
+    d = jnp.select([ref.form == 1, ref.form == 2, ref.form == 3], [d_sine, d_tri, d_smooth], 0.0)
+    dd = jnp.select([ref.form == 1, ref.form == 3], [dd_sine, dd_smooth], 0.0)
+    return ref.amp * d, ref.amp * dd
+
+
 def make_reference(nj: int, form: str = "square", amp_deg=15.0, freq=0.5, phase=0.0,
-                   t0=0.0, offset_deg=0.0) -> Reference:
+                   t0=0.0, offset_deg=0.0, ff=False) -> Reference:
     if form not in FORMS:
         raise ValueError(f"reference form must be one of {sorted(FORMS)}, got {form!r}")
     b = lambda v: jnp.broadcast_to(jnp.asarray(v, dtype=jnp.zeros(0).dtype), (nj,))
     return Reference(offset=b(offset_deg) * DEG, amp=b(amp_deg) * DEG, freq=b(freq), phase=b(phase),
-                     t0=b(t0), form=jnp.full((nj,), FORMS[form], dtype=jnp.int32))
+                     t0=b(t0), form=jnp.full((nj,), FORMS[form], dtype=jnp.int32), ff=b(1.0 if ff else 0.0))
 
 
 def square_reference(nj: int, amp_deg=15.0, period=2.0, t0=0.0) -> Reference:
@@ -84,7 +109,7 @@ def random_references(key, n: int, nj: int, amp_deg=(10.0, 25.0), freq=(0.25, 1.
     t0 = jax.random.uniform(k5, (n, 1), dtype, 0.0, 0.1)
     z = jnp.zeros((n, nj), dtype)
     return Reference(offset=z, amp=amp, freq=jnp.broadcast_to(fr, (n, nj)), phase=z,
-                     t0=jnp.broadcast_to(t0, (n, nj)), form=jnp.broadcast_to(form, (n, nj)))
+                     t0=jnp.broadcast_to(t0, (n, nj)), form=jnp.broadcast_to(form, (n, nj)), ff=z)
 
 
 # ---------------------------------------------------------------- disturbance

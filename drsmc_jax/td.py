@@ -61,6 +61,16 @@ def td_update(p: TDParams, s: TDState, q_d, h: float, eps: float = 0.0) -> TDSta
     return TDState(q1, q2, p2, q3)
 
 
+def size_r0(rated_torque, mass_diag, frac: float = 0.8):
+    """Sec. 3.1: r0 "according to the maximum acceleration that the system can actually
+    provide": frac x rated_i / D_ii per joint [rad/s^2]. The TD's bang-bang step then
+    reaches a step of A in about 1.553 sqrt(A / r0) s, within what the motor can follow."""
+    import numpy as np
+    if not 0 < frac <= 1:
+        raise ValueError(f"r0_frac must be in (0, 1], got {frac}")
+    return frac * np.asarray(rated_torque, float) / np.asarray(mass_diag, float)
+
+
 def td_check(p: TDParams, h: float, who: str) -> None:
     import numpy as np
     for f in ("r0", "h0", "r1", "c", "c2"):

@@ -88,6 +88,7 @@ class TuneSettings:
     eso_w: objectives.ESOWeights
     law_w: objectives.LawWeights
     unroll: int = 1  # lax.scan unroll of the rollouts (steps per loop iteration)
+    bl_gain_max: float = 0.5  # bound of dt (k + xi / phi) for sliding-mode candidates (0: none)
 
 
 def settings_from_config(cfg: dict) -> TuneSettings:
@@ -113,12 +114,18 @@ def settings_from_config(cfg: dict) -> TuneSettings:
             refine_scenarios=int(t["refine_scenarios"]), refine_td_eps=float(t["refine_td_eps"]),
             refine_phi_min=float(t["refine_phi_min"]), eval_chunk=int(t["eval_chunk"]), train=train,
             eso_w=objectives.ESOWeights(**{k: float(v) for k, v in t["eso_weights"].items()}),
-            law_w=objectives.LawWeights(**{k: float(v) for k, v in t["law_weights"].items()}),
-            unroll=int(t.get("unroll", 1)))
+            law_w=objectives.LawWeights(**{k: (str(v) if k == "errors" else float(v))
+                                           for k, v in t["law_weights"].items()}),
+            unroll=int(t.get("unroll", 1)), bl_gain_max=float(t.get("bl_gain_max", 0.5)))
+        if s.law_w.errors not in objectives.ERROR_CONVENTIONS:
+            raise ValueError(f"law_weights.errors must be one of {objectives.ERROR_CONVENTIONS}, "
+                             f"got {s.law_w.errors!r}")
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"config [tune]: {exc}") from exc
     if s.n_scenarios < 1 or s.n_val_scenarios < 1 or s.horizon_s <= 0 or s.unroll < 1:
         raise ConfigError("config [tune]: n_scenarios, n_val_scenarios, unroll >= 1 and horizon_s > 0 required")
+    if s.bl_gain_max < 0:
+        raise ConfigError(f"config field 'tune.bl_gain_max' must be >= 0, got {s.bl_gain_max}")
     return s
 
 
@@ -149,11 +156,23 @@ def assemble(base, space: ga.Space, values):
     return type(base)(**out)
 
 
-def _feasible(params):
-    """Per-joint feasibility (Remark 1) where the params hold ESO gains."""
+def boundary_layer_gain(params, dt: float):
+    """dt (k + xi / phi): the per-step contraction of s inside a sliding-mode law's
+    boundary layer (inf for an exact sgn, phi = 0)."""
+    phi = jnp.asarray(params.phi)
+    return jnp.where(phi > 0, dt * (params.k + params.xi / jnp.where(phi > 0, phi, 1.0)), jnp.inf)
+
+
+def _feasible(params, dt: float | None = None, bl_gain_max: float = 0.0):
+    """Per-joint feasibility: Remark 1 where the params hold ESO gains, and for the
+    sliding-mode laws a boundary-layer gain within bl_gain_max (when dt is given)."""
+    ok = None
     if all(hasattr(params, f) for f in ESO_FIELDS):
-        return eso_lib.is_stable(eso_lib.ESOParams(*(getattr(params, f) for f in ESO_FIELDS)))
-    return None
+        ok = eso_lib.is_stable(eso_lib.ESOParams(*(getattr(params, f) for f in ESO_FIELDS)))
+    if dt is not None and bl_gain_max > 0 and all(hasattr(params, f) for f in ("k", "xi", "phi")):
+        bl = boundary_layer_gain(params, dt) <= bl_gain_max
+        ok = bl if ok is None else ok & bl
+    return ok
 
 
 def chunked(score_fn, chunk: int):
@@ -216,7 +235,7 @@ class Stage(NamedTuple):
 def _excitation(arm, cfg, horizon, unroll=1):
     pid = controllers.make("pid", arm)
     from drsmc_jax.config import default_gains
-    p = default_gains(cfg, pid, arm.nj)
+    p = default_gains(cfg, pid, arm.nj, arm)
     run = make_rollout(arm, pid, horizon, sensor=sensor_from_config(cfg), record=("q", "dq", "q_meas", "tau"),
                        unroll=unroll)
     return jax.vmap(run, in_axes=(None, 0)), p
@@ -228,7 +247,7 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
         raise ConfigError(f"controller {controller!r} has no ESO to tune (use ladrc or drsmc)")
     ctrl = controllers.make(controller, arm)
     from drsmc_jax.config import default_gains
-    base = default_gains(cfg, ctrl, arm.nj) if base is None else base
+    base = default_gains(cfg, ctrl, arm.nj, arm) if base is None else base
     space = space_for(cfg, f"eso_{controller}", ctrl.params_type, arm.nj)
     horizon = int(round(settings.horizon_s / arm.dt))
     excite, pid_p = _excitation(arm, cfg, horizon, settings.unroll)
@@ -298,12 +317,12 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     with `actuator` (default ideal; e.g. the learned actuation network) in the loop."""
     from drsmc_jax.config import default_gains
     ctrl = controllers.make(controller, arm)
-    base = default_gains(cfg, ctrl, arm.nj) if base is None else base
+    base = default_gains(cfg, ctrl, arm.nj, arm) if base is None else base
     space = space_for(cfg, table or controller, ctrl.params_type, arm.nj)
     horizon = int(round(settings.horizon_s / arm.dt))
     q0 = q0_from_config(cfg, arm)
     sensor = sensor_from_config(cfg)
-    red = objectives.law_reducer(arm.dt, horizon, settings.law_w)
+    red = objectives.law_reducer(arm.dt, horizon, settings.law_w, u_scale=np.asarray(arm.rated_torque))
     run = make_rollout(arm, ctrl, horizon, sensor=sensor, reducer=red, actuator=actuator, unroll=settings.unroll)
     # many candidates x scenarios: vmap over scenarios inside, candidates outside
     batched = jax.vmap(jax.vmap(run, in_axes=(None, 0)), in_axes=(0, None))
@@ -311,7 +330,7 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     def score(params, sc):
         (J, _), div = batched(params, sc)  # (P, S, nj), (P, S)
         J = jnp.where(div[..., None] | ~jnp.isfinite(J), jnp.inf, J).mean(1)
-        ok = _feasible(params)
+        ok = _feasible(params, arm.dt, settings.bl_gain_max)
         return jnp.where(ok, J, jnp.inf) if ok is not None else J
 
     def sample(key, S):
@@ -484,6 +503,48 @@ def select(stage: Stage, result: GAResult, *, top: int = 8, hall: int = 16, star
         no_worse = np.all(Jp <= Jp[-1] * (1 + 1e-9), axis=1)  # pool[-1] is the start
         logsum = np.where(no_worse, logsum, np.inf)
     return pool[int(np.argmin(logsum))]
+
+
+def _stack(params_list):
+    return jax.tree_util.tree_map(lambda *v: jnp.stack([jnp.asarray(x) for x in v]), *params_list)
+
+
+class GuardResult(NamedTuple):
+    params: object  # the gains to keep ((nj,) leaves)
+    label: str  # which candidate they are
+    J_start: np.ndarray  # (nj,) closed-loop J_e of the start on the validation scenarios
+    J_kept: np.ndarray  # (nj,) the same for the kept gains
+    table: dict  # label -> (nj,) J_e of every candidate scored
+
+
+def guard(evaluate, start, candidates: dict, mix_fields=None) -> GuardResult:
+    """Never return worse gains than the start: score the start, every candidate
+    and (with `mix_fields`) each candidate's per-joint mix with the start (its
+    `mix_fields` taken only on the joints where it helps) in closed loop under
+    J_e (`evaluate`: params with (P, nj) leaves -> (P, nj), on the fixed
+    validation scenarios). Among those no worse than the start on any joint,
+    the one with the least sum of log J_e; the start itself qualifies."""
+    labels = ["start"] + list(candidates)
+    plist = [start] + list(candidates.values())
+    J = np.asarray(evaluate(_stack(plist)))
+    J = np.where(np.isfinite(J), J, np.inf)
+    if mix_fields:
+        mixes = {}
+        for lab, p, Jc in zip(labels[1:], plist[1:], J[1:]):
+            keep = Jc <= J[0]
+            if keep.any() and not keep.all():
+                mixes[f"{lab} on joints {(np.flatnonzero(keep) + 1).tolist()}, start elsewhere"] = start._replace(
+                    **{f: jnp.where(keep, jnp.asarray(getattr(p, f)), jnp.asarray(getattr(start, f)))
+                       for f in mix_fields})
+        if mixes:
+            Jm = np.asarray(evaluate(_stack(list(mixes.values()))))
+            J = np.concatenate([J, np.where(np.isfinite(Jm), Jm, np.inf)], 0)
+            labels += list(mixes)
+            plist += list(mixes.values())
+    ok = np.all(J <= J[0] * (1 + 1e-9), axis=1)  # the joints are coupled: every joint must hold
+    score = np.where(ok, log_score(J), np.inf)
+    i = int(np.argmin(score)) if np.any(np.isfinite(score)) else 0
+    return GuardResult(plist[i], labels[i], J[0], J[i], dict(zip(labels, J)))
 
 
 def refine(stage: Stage, genes, settings: TuneSettings, *, progress: bool = True):

@@ -30,7 +30,7 @@ def pid(arm):
 
 @pytest.fixture(scope="session")
 def pid_gains(cfg, pid, arm):
-    return cfglib.default_gains(cfg, pid, arm.nj)
+    return cfglib.default_gains(cfg, pid, arm.nj, arm)
 
 
 @pytest.fixture(scope="session")

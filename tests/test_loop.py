@@ -69,7 +69,9 @@ def test_records_and_divergence_is_isolated(arm, pid, pid_gains, batched, cfg):
     np.testing.assert_array_equal(np.asarray(tr.diverged), [False, True, False])
     for f in ALL_FIELDS[:-1]:
         assert getattr(tr, f).shape == (3, T, arm.nj), f
-    assert set(tr.aux) == {"integral", "d_filt"}
+    assert set(tr.aux) == {"integral", "d_filt", "ref", "dref"}
+    # PID's own reference is q_d itself (Eq. 15's e1 is then the raw error at the sensor)
+    np.testing.assert_array_equal(np.asarray(tr.q_law), np.asarray(tr.q_ref))
     good = np.asarray(tr.q)[[0, 2]]
     assert np.all(np.isfinite(good)) and np.all(np.isfinite(np.asarray(tr.q)[1]))
     # the good elements are what they are alone

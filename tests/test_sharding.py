@@ -36,7 +36,13 @@ def test_sharded_ga_equals_unsharded(tmp_path):
         f4 = l4.fitness(jax.device_put(g, sh), jax.random.PRNGKey(1))
         f1 = l1.fitness(g, jax.random.PRNGKey(1))
         assert len(f4.sharding.device_set) == 4
-        np.testing.assert_allclose(np.asarray(f4), np.asarray(f1), rtol=1e-9)
+        # random PID gains: some candidates' torque bangs between its limits, and J_e's effort
+        # term (total variation of the torque) of such a chaotic run turns per-device round-off
+        # into ~1e-6 relative (measured 1.8e-6 on one of 8); every other score agrees to 1e-9
+        f4, f1 = np.asarray(f4), np.asarray(f1)
+        close = np.isclose(f4, f1, rtol=1e-9, atol=0)
+        assert close.mean() > 0.8, close
+        np.testing.assert_allclose(f4, f1, rtol=1e-5)
         print("SHARDED-OK")
     """)
     env = dict(os.environ)

@@ -2,6 +2,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from drsmc_jax import signals
 from drsmc_jax.signals import DEG
@@ -100,3 +101,25 @@ def test_sensor_delay_and_noise_statistics():
     z = jax.lax.scan(lambda s, x: signals.sensor_read(s, x[1], 0.0, x[0])[::-1],
                      signals.sensor_init(jnp.asarray(q[0]), delay, jax.random.PRNGKey(0)), (jnp.arange(50), q[:50]))[1]
     np.testing.assert_array_equal(np.asarray(z), delayed[:50])
+
+
+@pytest.mark.parametrize("kind", ["sine", "triangle", "smooth_step", "square"])
+def test_reference_derivatives_match_finite_differences(kind):
+    ref = signals.make_reference(6, kind, amp_deg=np.linspace(10, 20, 6), freq=0.7, t0=0.13)
+    t = jnp.linspace(0.0, 2.0, 4001)
+    h = 1e-6
+    q = lambda tt: jax.vmap(lambda x: signals.reference_value(ref, x))(tt)
+    d, dd = jax.vmap(lambda x: signals.reference_derivatives(ref, x))(t)
+    fd = (q(t + h) - q(t - h)) / (2 * h)
+    fdd = jax.vmap(lambda x: signals.reference_derivatives(ref, x)[0])
+    fdd = (fdd(t + h) - fdd(t - h)) / (2 * h)
+    # away from the corners and jumps of the reference (where derivatives are not defined)
+    ddf = jax.vmap(lambda x: signals.reference_derivatives(ref, x)[1])
+    jump = np.abs(np.asarray(ddf(t + h)) - np.asarray(ddf(t - h))) > 1e-3  # acceleration steps
+    smooth = np.all((np.abs(np.asarray(fd) - np.asarray(d)) < 1e-4) & ~jump, axis=1)
+    assert smooth.mean() > 0.97
+    np.testing.assert_allclose(np.asarray(dd)[smooth], np.asarray(fdd)[smooth], atol=1e-3)
+    if kind == "square":
+        assert np.all(np.asarray(d) == 0) and np.all(np.asarray(dd) == 0)
+    else:
+        assert np.abs(np.asarray(d)).max() > 0.1  # not vacuous

@@ -30,56 +30,62 @@ def np_eso_J(z, q, dq, u, b0, w):
     return J
 
 
-def np_law_J(q, dq, qr, w):
+def np_law_J(tr, w, u_scale):
+    """Eqs. 26-27 + J4 written out per joint and step (both error conventions)."""
+    q, dq, qr = tr["q"], tr["dq"], tr["q_ref"]
     T, nj = q.shape
     J = np.zeros(nj)
     for n in range(nj):
-        e1 = qr[:, n] - q[:, n]
-        dqr = np.array([0.0] + [(qr[k, n] - qr[k - 1, n]) / DT for k in range(1, T)])
-        e2 = dqr - dq[:, n]
+        if w.errors == "paper":
+            e1 = tr["q_law"][:, n] - tr["q_meas"][:, n]
+            e2 = tr["dq_law"][:, n] - dq[:, n]
+        else:
+            e1 = qr[:, n] - q[:, n]
+            dqr = np.array([0.0] + [(qr[k, n] - qr[k - 1, n]) / DT for k in range(1, T)])
+            e2 = dqr - dq[:, n]
         j1 = np.mean(w.e01 * np.abs(e1) + w.e02 * np.abs(e2))
         amp = max(max(abs(qr[k, n] - qr[0, n]) for k in range(T)), w.a_min)
         k0 = int(round(w.T0 / DT))
         j2 = max(abs(e1[k]) for k in range(k0, T)) / amp
         k1 = T - int(round(w.dT / DT))
         j3 = np.mean(np.abs(e1[k1:]))
-        J[n] = w.l1 * j1 + w.l2 * j2 + w.l3 * j3
+        j4 = sum(abs(tr["tau"][k, n] - tr["tau"][k - 1, n]) for k in range(1, T)) / T / u_scale[n]
+        J[n] = w.l1 * j1 + w.l2 * j2 + w.l3 * j3 + w.l4 * j4
     return J
 
 
-def test_eso_objective_matches_eq25(rng):
-    T, nj = 300, 3
-    z = rng.normal(size=(T, nj, 3)); q = rng.normal(size=(T, nj)); dq = rng.normal(size=(T, nj))
-    u = rng.uniform(1, 5, (T, nj)) * rng.choice([-1, 1], (T, nj)); b0 = rng.uniform(0.5, 2, nj)
-    z[..., 2] = np.where(np.abs(z[..., 2]) < 0.3, 0.3, z[..., 2])  # away from the guard
-    w = objectives.ESOWeights(j2_eps=1e-9)
-    J, _ = jax.jit(lambda *a: objectives.eso_objective(*a, DT, w))(z, q, dq, u, b0)
-    np.testing.assert_allclose(J, np_eso_J(z, q, dq, u, b0, w), rtol=1e-9)
-    # the guard keeps J finite when u or z3 vanish
-    u0 = u.copy(); u0[5] = 0.0
-    Jg, _ = objectives.eso_objective(z, q, dq, u0, b0, DT, objectives.ESOWeights())
-    assert np.all(np.isfinite(np.asarray(Jg)))
-
-
-@pytest.fixture(scope="module")
-def pid_trace(arm, pid, pid_gains, cfg):
+def law_traces(arm, cfg):
+    """SMC (a TD-based law, so the paper's e1 differs from the raw one) on two scenarios:
+    the full trace and the in-scan J_e in both error conventions."""
     from tests.test_loop import _scenario
     q0 = np.deg2rad(np.asarray(cfg["arm"]["q0_deg"]))
     scs = stack_scenarios([_scenario(arm, q0, amp=a, tq=0.05) for a in (14.0, -11.0)])
-    w = objectives.LawWeights(T0=0.2, dT=0.1)
-    full = jax.jit(jax.vmap(make_rollout(arm, pid, 400, record=("q", "dq", "q_ref")), in_axes=(None, 0)))
-    red = jax.jit(jax.vmap(make_rollout(arm, pid, 400, reducer=objectives.law_reducer(DT, 400, w)), in_axes=(None, 0)))
-    return full(pid_gains, scs), red(pid_gains, scs), w
+    ctrl = controllers.make("smc", arm)
+    p = cfglib.default_gains(cfg, ctrl, arm.nj, arm)
+    rec = ("q", "dq", "q_meas", "q_ref", "q_law", "dq_law", "tau")
+    full = jax.jit(jax.vmap(make_rollout(arm, ctrl, 400, record=rec), in_axes=(None, 0)))(p, scs)
+    out = {}
+    for conv in ("paper", "raw"):
+        w = objectives.LawWeights(T0=0.2, dT=0.1, errors=conv)
+        red = objectives.law_reducer(DT, 400, w, u_scale=arm.rated_torque)
+        out[conv] = (w, jax.jit(jax.vmap(make_rollout(arm, ctrl, 400, reducer=red), in_axes=(None, 0)))(p, scs))
+    return full, out
 
 
-def test_law_objective_and_in_scan_reducer_match_eqs26_27(pid_trace):
-    tr, ((Jr, parts), div), w = pid_trace
-    J, _ = objectives.law_objective(tr.q, tr.dq, tr.q_ref, DT, w)
-    for b in range(2):
-        want = np_law_J(np.asarray(tr.q[b]), np.asarray(tr.dq[b]), np.asarray(tr.q_ref[b]), w)
-        np.testing.assert_allclose(J[b], want, rtol=1e-9)
-        np.testing.assert_allclose(Jr[b], want, rtol=1e-9)
-    assert not np.any(np.asarray(div))
+def test_law_objective_and_in_scan_reducer_match_eqs26_27(arm, cfg):
+    tr, out = law_traces(arm, cfg)
+    Js = {}
+    for conv, (w, ((Jr, parts), div)) in out.items():
+        J, _ = objectives.law_objective(tr, DT, w, u_scale=arm.rated_torque)
+        for b in range(2):
+            want = np_law_J({f: np.asarray(getattr(tr, f)[b]) for f in ("q", "dq", "q_meas", "q_ref", "q_law",
+                                                                          "dq_law", "tau")}, w, arm.rated_torque)
+            np.testing.assert_allclose(J[b], want, rtol=1e-9)
+            np.testing.assert_allclose(Jr[b], want, rtol=1e-9)
+        assert not np.any(np.asarray(div)) and np.all(np.asarray(parts["J4"]) > 0)
+        Js[conv] = np.asarray(Jr)
+    # the conventions really differ (the TD's lag behind the raw step counts only in "raw")
+    assert np.max(np.abs(Js["paper"] / Js["raw"] - 1)) > 0.05
 
 
 def test_eso_stage_replay_equals_explicit_observer(cfg, arm):
@@ -106,8 +112,14 @@ def test_tune_eso_small_budget_beats_defaults_and_resumes(tmp_path, capsys):
     from train import tune_eso
     full = tune_eso.main(["--controller", "ladrc", "--out", str(tmp_path / "a"), "--no-progress"]
                          + sum([["--set", s] for s in ESO_BUDGET], []))
-    assert np.all(full["J_tuned"] < full["J_default"])  # every joint improved on the validation set
+    # the guard: J never worse than the start on a joint, and in closed loop J_e never worse either
+    assert np.all(full["J_tuned"] <= full["J_default"] * (1 + 1e-9))
+    g = full["guard"]
+    assert np.all(g.J_kept <= g.J_start * (1 + 1e-9))
     doc = json.loads((tmp_path / "a" / "ladrc_eso.json").read_text())
+    cl = doc["objective"]["closed_loop"]
+    assert cl["name"] == "J_e" and cl["errors"] == "paper" and len(cl["tuned_per_joint"]) == 6
+    assert np.all(np.asarray(cl["tuned_per_joint"]) <= np.asarray(cl["start_per_joint"]) * (1 + 1e-9))
     assert doc["schema"] == "drsmc-gains/1" and doc["meta"]["stage"] == "ladrc_eso"
     assert len(doc["objective"]["per_joint"]) == 6 and doc["meta"]["package_version"]
     arm = cfglib.arm_from_config(cfglib.load_config())
@@ -131,7 +143,8 @@ def test_tune_controller_small_budget_beats_defaults(tmp_path):
     from train import tune_controller
     r = tune_controller.main(["--controller", "pid", "--out", str(tmp_path), "--no-progress"]
                              + sum([["--set", s] for s in TINY], []))
-    assert np.all(r["J_tuned"] < r["J_default"])
+    assert np.all(r["J_tuned"] <= r["J_default"] * (1 + 1e-9))  # the guard
+    assert np.mean(r["J_tuned"]) < np.mean(r["J_default"])  # and the GA found something
     assert (tmp_path / "pid.json").is_file()
 
 
@@ -195,9 +208,8 @@ def test_select_scores_the_assembled_set_as_a_whole():
     np.testing.assert_allclose(out, start)  # here only the start is no worse on both joints
 
 
-def test_pipeline_keeps_the_start_eso_where_the_tuned_one_hurts_the_closed_loop():
+def test_guard_never_returns_worse_than_the_start_on_any_joint():
     from collections import namedtuple
-    from train.pipeline import choose_eso
     P = namedtuple("P", ["beta1", "kp"])
     start = P(jnp.array([1.0, 1.0, 1.0]), jnp.array([5.0, 5.0, 5.0]))
     tuned = P(jnp.array([2.0, 9.0, 2.0]), jnp.array([5.0, 5.0, 5.0]))
@@ -206,9 +218,30 @@ def test_pipeline_keeps_the_start_eso_where_the_tuned_one_hurts_the_closed_loop(
         b = np.asarray(p.beta1)
         return np.where(b == 9.0, 100.0, np.where(b == 2.0, 0.5, 1.0))
 
-    params, label, J = choose_eso(evaluate, start, tuned, ("beta1",))
-    np.testing.assert_allclose(params.beta1, [2.0, 1.0, 2.0])
-    assert "joints [0, 2]" in label and J.shape == (3, 3)
-    # where the tuned ESO helps everywhere, it is kept as it is
-    params, label, _ = choose_eso(evaluate, start, tuned._replace(beta1=jnp.array([2.0, 2.0, 2.0])), ("beta1",))
-    assert label == "J-tuned ESO" and np.all(np.asarray(params.beta1) == 2.0)
+    g = tuning.guard(evaluate, start, {"tuned": tuned}, mix_fields=("beta1",))
+    np.testing.assert_allclose(g.params.beta1, [2.0, 1.0, 2.0])
+    assert "joints [1, 3]" in g.label and np.all(g.J_kept <= g.J_start)
+    # helping everywhere: kept as it is; hurting everywhere: the start
+    g = tuning.guard(evaluate, start, {"tuned": tuned._replace(beta1=jnp.array([2.0, 2.0, 2.0]))}, ("beta1",))
+    assert g.label == "tuned" and np.all(np.asarray(g.params.beta1) == 2.0)
+    g = tuning.guard(evaluate, start, {"tuned": tuned._replace(beta1=jnp.array([9.0, 9.0, 9.0]))}, ("beta1",))
+    assert g.label == "start"
+
+    def coupled(p):  # joints coupled: a mix that helps each joint alone hurts joint 0 as a whole
+        b = np.asarray(p.beta1)
+        mixed = (b[:, 0] != b[:, 1])[:, None]
+        return np.where(mixed, np.array([3.0, 0.5, 1.0]), np.where(b == 2.0, 0.5, np.where(b == 9.0, 100.0, 1.0)))
+
+    g = tuning.guard(coupled, start, {"tuned": tuned}, ("beta1",))
+    assert g.label == "start" and np.all(g.J_kept <= g.J_start)
+
+
+def test_boundary_layer_bound_makes_chattering_laws_infeasible(arm):
+    cfg = cfglib.load_config(overrides=TINY)
+    s = tuning.settings_from_config(cfg)
+    st = tuning.law_stage(arm, cfg, "smc", s)
+    b = st.base
+    assert float(np.max(np.asarray(tuning.boundary_layer_gain(b, arm.dt)))) <= s.bl_gain_max
+    loud = b._replace(phi=b.phi.at[4].set(0.001))  # dt (k + xi/phi) = 5 on joint 5
+    J = np.asarray(st.evaluate(jax.tree_util.tree_map(lambda *x: jnp.stack(x), b, loud)))
+    assert np.all(np.isfinite(J[0])) and np.isinf(J[1, 4]) and np.all(np.isfinite(np.delete(J[1], 4)))

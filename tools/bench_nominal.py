@@ -35,7 +35,7 @@ def main():
         rates = {}
         for method in ("mjx", "chain"):
             c = controllers.make(a.controller, arm, nominal_method=method)
-            params = cfglib.default_gains(cfg, c, arm.nj)
+            params = cfglib.default_gains(cfg, c, arm.nj, arm)
             f = jax.jit(jax.vmap(make_rollout(arm, c, a.horizon, record=("q",)), in_axes=(None, 0)))
             t0 = time.perf_counter()
             out = jax.block_until_ready(f(params, sc))

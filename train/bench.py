@@ -302,7 +302,7 @@ def main(argv=None):
             raise SystemExit(f"error: unknown actuator {a!r} (ideal, mlp)")
     for name in ([] if args.skip_loop else names):
         ctrl = controllers.make(name, arm)
-        params = cfglib.default_gains(cfg, ctrl, arm.nj)
+        params = cfglib.default_gains(cfg, ctrl, arm.nj, arm)
         for aname, act in acts.items():
             label = name if aname == "ideal" else f"{name}+{aname}"
             for b in batches:

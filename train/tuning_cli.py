@@ -54,7 +54,7 @@ def load_base(path, cfg, arm, controller):
             return load_gains(path, ctrl, arm.nj)
         except GainsError as exc:
             fail(str(exc))
-    return cfglib.default_gains(cfg, ctrl, arm.nj)
+    return cfglib.default_gains(cfg, ctrl, arm.nj, arm)
 
 
 def _one(params):
@@ -71,9 +71,21 @@ def summary_table(names, before, after, label: str) -> str:
     return "\n".join(rows)
 
 
+def closed_loop_evaluate(cfg, arm, settings, stage: tuning.Stage, controller: str, actuator=None):
+    """J_e on the fixed validation scenarios (params with (P, nj) leaves -> (P, nj)):
+    the law stage's own scorer, or one built for an ESO stage, so every tuning
+    command is judged by the controller it returns, in closed loop."""
+    if stage.name == "law":
+        return stage.evaluate
+    return tuning.law_stage(arm, cfg, controller, settings, stage.base, actuator=actuator,
+                            sharding=SHARDING).evaluate
+
+
 def run_stage(args, cfg, arm, settings, stage: tuning.Stage, controller: str, tag: str, label: str,
-              base, *, stop_after=None, extra_meta=None) -> dict:
-    """GA (+ optional refinement) on `stage`; writes <out>/<tag>.json. Returns a result dict."""
+              base, *, stop_after=None, extra_meta=None, actuator=None) -> dict:
+    """GA (+ optional refinement) on `stage`, then the closed-loop guard: the result is
+    scored under J_e on the validation scenarios against `base` and never worse on any
+    joint. Writes <out>/<tag>.json. Returns a result dict."""
     out = pathlib.Path(args.out)
     ckpt = out / f"{tag}.ckpt.npz"
     seeds = [stage.space.encode(np.stack([np.asarray(getattr(base, n)) for n in stage.space.names], -1))]
@@ -87,15 +99,19 @@ def run_stage(args, cfg, arm, settings, stage: tuning.Stage, controller: str, ta
         print(f"stopped after {res.generations_run} generations; checkpoint at {ckpt} (rerun with --resume)")
         return {"stopped": True, "generations_run": res.generations_run}
     genes = tuning.select(stage, res, start_genes=seeds[0])
+    decode = lambda g: tuning.assemble(base, stage.space, stage.space.decode(jnp.asarray(g)))
+    candidates = {"GA pick": decode(genes)}
     refined = None
     if settings.refine_steps > 0:
         g2, l0, l1 = tuning.refine(stage, genes, settings, progress=not args.no_progress)
         refined = {"loss_before": l0, "loss_after": l1, "steps": settings.refine_steps}
         print(f"gradient refinement ({settings.refine_steps} steps, smooth surrogates): "
               f"objective {l0:.5g} -> {l1:.5g}")
-        genes = g2
-    tuned = tuning.assemble(base, stage.space, stage.space.decode(jnp.asarray(genes)))
-    J_def = np.asarray(stage.evaluate(_one(base)))[0]
+        candidates["GA pick + gradient refinement"] = decode(g2)
+    J_def = np.asarray(stage.evaluate(_one(base)))[0]  # the stage's own objective (J or J_e)
+    evaluate = closed_loop_evaluate(cfg, arm, settings, stage, controller, actuator)
+    g = tuning.guard(evaluate, base, candidates, mix_fields=stage.space.names)
+    tuned = g.params
     J_tun = np.asarray(stage.evaluate(_one(tuned)))[0]
     ctrl = controllers.make(controller, arm)
     try:
@@ -105,13 +121,22 @@ def run_stage(args, cfg, arm, settings, stage: tuning.Stage, controller: str, ta
     print(f"{tag}: {settings.ga.population} x {settings.ga.generations} generations, "
           f"{settings.n_scenarios} scenarios/candidate, {res.seconds:.1f}s, "
           f"{res.evals_per_s:,.0f} candidate-evaluations/s")
-    print(summary_table(arm.joint_names, J_def, J_tun, label))
+    if label != "J_e":
+        print(f"stage objective {label} on the validation scenarios (lower is better):")
+        print(summary_table(arm.joint_names, J_def, J_tun, label))
+    print(f"closed-loop guard, J_e ({settings.law_w.errors} errors) on {settings.n_val_scenarios} validation "
+          f"scenarios: kept the {g.label}")
+    print(summary_table(arm.joint_names, g.J_start, g.J_kept, "J_e"))
     meta = {"config": cfg, "seed": settings.seed, "stage": tag, "generations": settings.ga.generations,
             "population": settings.ga.population, "seconds": res.seconds, "evals_per_s": res.evals_per_s,
             "tuned_fields": list(stage.space.names), **(extra_meta or {})}
     objective = {"name": label, "per_joint": J_tun.tolist(), "default_per_joint": J_def.tolist(),
-                 "history_best": res.history.tolist(), "refinement": refined}
+                 "history_best": res.history.tolist(), "refinement": refined,
+                 "closed_loop": {"name": "J_e", "errors": settings.law_w.errors, "kept": g.label,
+                                 "start_per_joint": g.J_start.tolist(), "tuned_per_joint": g.J_kept.tolist(),
+                                 "candidates": {k: v.tolist() for k, v in g.table.items()}}}
     path = save_gains(out / f"{tag}.json", ctrl, jax.tree_util.tree_map(np.asarray, tuned), arm.joint_names,
                       objective=objective, meta=meta)
     print(f"wrote {path}")
-    return {"path": str(path), "J_default": J_def, "J_tuned": J_tun, "params": tuned, "result": res}
+    return {"path": str(path), "J_default": J_def, "J_tuned": J_tun, "params": tuned, "result": res,
+            "guard": g}

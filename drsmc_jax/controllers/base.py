@@ -20,6 +20,9 @@ class Obs(NamedTuple):
     step: jax.Array  # () int
     q: jax.Array  # (nj,) measured joint angles [rad] (noisy, delayed)
     q_ref: jax.Array  # (nj,) desired joint angles q_d [rad]
+    dq_ref: jax.Array | float = 0.0  # (nj,) its analytic derivative [rad/s]
+    ddq_ref: jax.Array | float = 0.0  # (nj,) [rad/s^2]
+    ref_ff: jax.Array | float = 0.0  # (nj,) 1: laws use q_d and these derivatives instead of the TD's
 
 
 class Controller(NamedTuple):
@@ -100,7 +103,10 @@ def combine(members: tuple[Controller, ...]) -> Controller:
         outs = [c.update(p, s, obs) for c, p, s in zip(members, ps, state)]
         taus = jnp.stack([o[0] for o in outs])
         tau = taus[idx]
-        return tau, tuple(o[1] for o in outs), {}
+        # the applied member's own reference, so errors can be read in the paper's convention
+        pick = lambda key, dflt: jnp.stack([jnp.broadcast_to(o[2].get(key, dflt), tau.shape) for o in outs])[idx]
+        aux = {"ref": pick("ref", obs.q_ref), "dref": pick("dref", obs.dq_ref)}
+        return tau, tuple(o[1] for o in outs), aux
 
     def check(params):
         for c, p in zip(members, params[1]):

@@ -9,6 +9,24 @@ from drsmc_jax.td import TDParams
 
 TD_FIELDS = TDParams._fields
 SWITCH_MODES = ("sign", "tanh")
+# Velocity scale [rad/s] of the friction feed-forward's sgn: the TD's velocity
+# decays smoothly to zero at a step's end, and an exact sgn there would flip
+# +-f_c1 on round-off.
+FF_V_EPS = 0.01
+
+
+def law_reference(td, obs):
+    """(q~_d, dq~_d, ddq~_d) the law tracks: the TD's outputs, or, where the scenario
+    asks for reference feed-forward (obs.ref_ff), q_d and its analytic derivatives."""
+    ff = jnp.asarray(obs.ref_ff) > 0
+    return (jnp.where(ff, obs.q_ref, td.q1), jnp.where(ff, obs.dq_ref, td.q2),
+            jnp.where(ff, obs.ddq_ref, td.q3))
+
+
+def friction_feedforward(kf, fc1, fc2, dref):
+    """tau_fw of Fig. 1: the nominal friction of Eq. 28 at the reference velocity,
+    scaled per joint by kf (1: on, 0: off)."""
+    return kf * (fc1 * jnp.tanh(dref / FF_V_EPS) + fc2 * dref)
 
 
 def switch(s, phi, mode: str = "sign"):

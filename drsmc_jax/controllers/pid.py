@@ -49,7 +49,8 @@ def make_pid(arm, *, u_max=None) -> Controller:
     def update(params: PIDParams, state: PIDState, obs: Obs):
         e = obs.q_ref - obs.q
         u, state, u_raw = pid_update_math(params, state, e, dt, jnp.asarray(u_max, e.dtype))
-        return u, state, {"integral": state.integral, "d_filt": state.d_filt}
+        return u, state, {"integral": state.integral, "d_filt": state.d_filt, "ref": obs.q_ref,
+                          "dref": jnp.broadcast_to(obs.dq_ref, e.shape)}
 
     def check(p: PIDParams) -> None:
         for f in ("kp", "ki", "kd", "tf"):
