@@ -13,17 +13,27 @@ def test_simulate_default_writes_plot_and_metrics(tmp_path, capsys):
     m = simulate.main(["--set", "scenario.square.horizon_s=0.6", "--out", str(tmp_path)])
     out = capsys.readouterr().out
     assert "rise_time" in out and "elfin_joint6" in out
+    # both conventions, each labelled, the paper's first
+    i_paper, i_raw = out.index("errors: paper convention (e1 = law's reference - measured angle, Eq. 15)"), \
+        out.index("errors: raw (q_d - true q)")
+    assert i_paper < i_raw
     assert (tmp_path / "pid_square.png").stat().st_size > 10_000
     js = json.loads((tmp_path / "pid_square.json").read_text())
-    assert len(js["rise_time"]) == 6 and not m["diverged"]
-    assert np.all(np.asarray(m["rise_time"]) < 0.5)  # every joint reached 90% of the 15 deg step
+    assert set(js) == {"paper", "raw", "units", "conventions"} and js["units"]["rise_time"] == "s"
+    assert js["units"]["ess"] == "deg" and "chattering" in js["units"]
+    for conv in ("paper", "raw"):
+        assert len(js[conv]["rise_time"]) == 6 and not m[conv]["diverged"]
+        assert np.all(np.asarray(m[conv]["rise_time"]) < 0.5)  # every joint reached 90% of the 15 deg step
 
 
 def test_simulate_disturbance_scenario_reports_table2(tmp_path, capsys):
-    m = simulate.main(["--scenario", "disturbance", "--set", "scenario.disturbance.horizon_s=3.0",
-                       "--out", str(tmp_path)])
-    assert {"M_p", "M_pp", "M_a"} <= set(m)
-    assert np.all(m["M_p"] >= m["M_a"])
+    m = simulate.main(["--scenario", "disturbance", "--controller", "ladrc",
+                       "--set", "scenario.disturbance.horizon_s=3.0", "--out", str(tmp_path)])
+    for conv in ("paper", "raw"):
+        assert {"M_p", "M_pp", "M_a"} <= set(m[conv])
+        assert np.all(m[conv]["M_p"] >= m[conv]["M_a"])
+    # the TD-based law's raw error holds the TD's lag behind the sine; e1 does not
+    assert np.mean(m["paper"]["M_a"]) < np.mean(m["raw"]["M_a"])
 
 
 def test_bad_config_and_gains_are_refused(tmp_path, capsys):
@@ -54,9 +64,15 @@ def test_compare_all_four_track_the_square_wave(tmp_path, capsys):
     per = simulate.main(["--compare", "--set", "scenario.square.horizon_s=1.0", "--out", str(tmp_path)])
     out = capsys.readouterr().out
     assert "DRSMC" in out and "e_ss [deg]" in out
-    assert set(per) == {"pid", "ladrc", "smc", "drsmc"}
-    for name, m in per.items():
-        assert not m["diverged"], name
-        assert np.all(np.isfinite(m["rise_time"])), name  # every joint reached 90% of the step
-    assert np.mean(per["drsmc"]["ess"]) < np.mean(per["pid"]["ess"])
+    assert out.index("errors: paper convention") < out.index("errors: raw (q_d - true q)")
+    assert set(per) == {"paper", "raw"}
+    for conv in ("paper", "raw"):
+        assert set(per[conv]) == {"pid", "ladrc", "smc", "drsmc"}
+        for name, m in per[conv].items():
+            assert not m["diverged"], name
+            assert np.all(np.isfinite(m["rise_time"])), name  # every joint reached 90% of the step
+        assert np.mean(per[conv]["drsmc"]["ess"]) < np.mean(per[conv]["pid"]["ess"])
     assert (tmp_path / "compare_square.png").is_file()
+    js = json.loads((tmp_path / "compare_square.json").read_text())
+    assert set(js["paper"]) == set(js["raw"]) == {"pid", "ladrc", "smc", "drsmc"}
+    assert js["units"]["settling_time"] == "s"

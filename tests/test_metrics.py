@@ -94,3 +94,105 @@ def test_iae_ise_chattering(rng):
     np.testing.assert_allclose(metrics.ise(e, DT), (e ** 2).sum(1) * DT, rtol=1e-12)
     want = np.array([[np.mean([abs(tau[b, k, j] - tau[b, k - 1, j]) for k in range(1, 500)]) for j in range(6)] for b in range(2)])
     np.testing.assert_allclose(metrics.chattering(tau), want, rtol=1e-12)
+
+
+# ------------------------------------------------------------ error conventions (evaluate)
+SQUARE = {"form": "square", "freq": 0.5, "t0": 0.0, "dist_tq_frac": 0.0}
+DIST = {"form": "sine", "freq": 1.0, "t0": 0.0, "dist_tq_frac": 0.25, "dist_freq": 4.0, "dist_t1": 0.5}
+
+
+def _trace(q, q_ref, q_meas, q_law, tau):
+    from drsmc_jax.loop import Trace
+    return Trace(q=q, dq=None, q_meas=q_meas, q_ref=q_ref, q_law=q_law, dq_law=None, tau_cmd=None, tau=tau,
+                 dist=None, aux=None, diverged=np.asarray(False))
+
+
+def _responses(rng, T=2000):
+    t = np.arange(T) * DT
+    amp = rng.uniform(0.1, 0.3, 6)
+    q_ref = np.where(t[:, None] < 1.0, amp, 0.0) * np.ones((T, 6))  # square: up at 0, down at 1 s
+    q = second_order(t[:, None], rng.uniform(0.5, 0.9, 6), rng.uniform(15, 30, 6), amp) * (t[:, None] < 1.0)
+    q = q + 2e-3 * np.sin(2 * np.pi * 4 * t)[:, None] * (t[:, None] >= 0.5)
+    tau = rng.normal(size=(T, 6))
+    return t, q_ref, q, tau
+
+
+def test_paper_and_raw_conventions_agree_when_law_ref_is_qd_and_sensor_is_ideal(rng):
+    from drsmc_jax import evaluate
+    _, q_ref, q, tau = _responses(rng)
+    tr = _trace(q, q_ref, q_meas=q, q_law=q_ref, tau=tau)  # PID without sensor noise or delay
+    for sc in (SQUARE, DIST):
+        both = evaluate.both_conventions(tr, sc, DT)
+        assert set(both) == {"paper", "raw"} and set(both["paper"]) == set(both["raw"])
+        for k in both["raw"]:
+            np.testing.assert_allclose(both["paper"][k], both["raw"][k], rtol=1e-12, atol=1e-15, err_msg=k)
+    assert {"M_p", "M_pp", "M_a"} <= set(both["paper"])
+    step = evaluate.scenario_metrics(tr, SQUARE, DT, "paper")
+    assert {"rise_time", "settling_time", "overshoot", "ess"} <= set(step)
+
+
+def test_paper_convention_is_law_reference_against_measured_angle(rng):
+    from drsmc_jax import evaluate
+    _, q_ref, q, tau = _responses(rng)
+    q_law = np.zeros_like(q_ref)  # a lagging TD: first-order filter of q_ref
+    for k in range(1, len(q_ref)):
+        q_law[k] = q_law[k - 1] + 0.05 * (q_ref[k] - q_law[k - 1])
+    q_meas = np.concatenate([q[:1], q[:-1]]) + 1e-5 * rng.normal(size=q.shape)  # 1-step delay + noise
+    tr = _trace(q, q_ref, q_meas, q_law, tau)
+    e1, e = q_law - q_meas, q_ref - q
+    paper = evaluate.scenario_metrics(tr, SQUARE | {"dist_tq_frac": 0.25, "dist_t1": 0.5}, DT, "paper")
+    raw = evaluate.scenario_metrics(tr, SQUARE | {"dist_tq_frac": 0.25, "dist_t1": 0.5}, DT, "raw")
+    np.testing.assert_allclose(paper["iae"], metrics.iae(e1, DT), rtol=1e-12)
+    np.testing.assert_allclose(paper["ise"], metrics.ise(e1, DT), rtol=1e-12)
+    np.testing.assert_allclose(raw["iae"], metrics.iae(e, DT), rtol=1e-12)
+    for k, v in metrics.disturbance_metrics(e1, DT, 0.5, 0.25).items():
+        np.testing.assert_allclose(paper[k], v, rtol=1e-12, err_msg=k)
+    for k, v in metrics.disturbance_metrics(e, DT, 0.5, 0.25).items():
+        np.testing.assert_allclose(raw[k], v, rtol=1e-12, err_msg=k)
+    # step shape: the measured angle against the q_d step; e_ss of e1 over the window's last 10 %
+    step = metrics.step_metrics(q_meas, q_ref, DT, 0, 1000)
+    for k in ("rise_time", "settling_time", "overshoot"):
+        np.testing.assert_allclose(paper[k], step[k], rtol=1e-12, err_msg=k)
+    np.testing.assert_allclose(paper["ess"], np.abs(e1[900:1000]).mean(0), rtol=1e-12)
+    np.testing.assert_allclose(raw["ess"], np.abs(e[900:1000]).mean(0), rtol=1e-12)
+    np.testing.assert_array_equal(paper["chattering"], raw["chattering"])  # the torque's, in both
+    assert np.all(paper["iae"] != raw["iae"]) and np.all(paper["M_p"] != raw["M_p"])
+
+
+def test_convention_names_and_missing_fields_are_refused(rng):
+    import pytest
+    from drsmc_jax import evaluate
+    _, q_ref, q, tau = _responses(rng, 1200)
+    tr = _trace(q, q_ref, None, None, tau)
+    with pytest.raises(ValueError, match="unknown error convention 'Paper'"):
+        evaluate.scenario_metrics(tr, SQUARE, DT, "Paper")
+    with pytest.raises(ValueError, match="needs a trace recorded with \\['q_law', 'q_meas'\\]"):
+        evaluate.scenario_metrics(tr, SQUARE, DT, "paper")
+    m = evaluate.scenario_metrics(tr, SQUARE, DT)  # raw is the default and needs neither
+    with pytest.raises(ValueError, match="unknown error convention"):
+        evaluate.format_joint_table(m, [f"j{i}" for i in range(6)], "both")
+    # tables say which convention they show; no header runs into the next
+    m = evaluate.scenario_metrics(tr, SQUARE | {"dist_tq_frac": 0.25, "dist_t1": 0.5}, DT)
+    txt = evaluate.format_joint_table(m, [f"elfin_joint{i + 1}" for i in range(6)], "raw")
+    assert txt.splitlines()[0] == evaluate.CONVENTION_TITLES["raw"] == "errors: raw (q_d - true q)"
+    head = txt.splitlines()[1]
+    for k, u in evaluate.UNITS.items():
+        assert f" {k} [{u}]" in head, k
+    assert "ise [deg^2 s] " in head and "]chattering" not in head
+    cmp = evaluate.format_compare_table({"pid": m, "drsmc": m}, "paper")
+    assert cmp.startswith("errors: paper convention (e1 = law's reference - measured angle, Eq. 15)\n")
+
+
+def test_rollout_pid_without_sensor_noise_or_delay_gives_equal_conventions(cfg, arm, pid, pid_gains):
+    """The loop records q_law = q_d for PID and q_meas = q with an ideal sensor."""
+    from drsmc_jax import config as cfglib
+    from drsmc_jax import evaluate
+    from drsmc_jax.loop import SensorConfig, make_rollout
+    sc, _ = cfglib.scenario_from_config(cfg, "square", arm)
+    tr = jax.jit(make_rollout(arm, pid, 300, sensor=SensorConfig(0.0, 0),
+                              record=("q", "q_ref", "q_meas", "q_law", "tau")))(pid_gains, sc)
+    np.testing.assert_array_equal(tr.q_law, tr.q_ref)
+    np.testing.assert_array_equal(tr.q_meas, tr.q)
+    both = evaluate.both_conventions(tr, {"form": "square", "freq": 0.5}, arm.dt)
+    for k in both["raw"]:
+        np.testing.assert_allclose(both["paper"][k], both["raw"][k], rtol=1e-12, atol=1e-15, err_msg=k)

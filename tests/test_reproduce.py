@@ -11,46 +11,72 @@ from drsmc_jax import controllers, evaluate
 from drsmc_jax.gains import save_gains
 from train import report, reproduce, simulate
 
-SHORT = ["--set", "scenario.square.horizon_s=1.2", "--set", "scenario.disturbance.horizon_s=1.6"]
+SHORT = ["--set", "scenario.square.horizon_s=1.2", "--set", "scenario.disturbance.horizon_s=1.6",
+         "--set", "scenario.disturbance_ff.horizon_s=1.6"]
+CONVS = ("paper", "raw")
 
 
 def test_reproduce_writes_the_folder_and_its_report_comes_from_the_run(tmp_path, cfg, arm, capsys):
     # default gains stand in for the tuned ones (--skip-tune reads <out>/tune/seed<s>/)
     for n in reproduce.NAMES:
         c = controllers.make(n, arm)
-        save_gains(tmp_path / "tune" / "seed0" / f"{n}.json", c, cfglib.default_gains(cfg, c, arm.nj),
+        save_gains(tmp_path / "tune" / "seed0" / f"{n}.json", c, cfglib.default_gains(cfg, c, arm.nj, arm),
                    arm.joint_names)
     res = reproduce.main(["--out", str(tmp_path), "--skip-tune", "--skip-actuator", "--seeds", "0",
                           "--noise-seeds", "1", "--mass-scales", "1.1", "--friction-scales", "1.0"] + SHORT)
     for f in ("metrics.json", "metrics.csv", "robust_cases.csv", "report.md", "gains/seed0/drsmc.json",
               "fig6_7_square_sim.png", "fig10_11_square_twin.png", "fig8_disturbance_sim.png",
-              "fig12_13_disturbance_twin.png", "fig14_dist_freqs_sim.png", "fig14_dist_freqs_twin.png"):
+              "fig12_13_disturbance_twin.png", "fig14_dist_freqs_sim.png", "fig14_dist_freqs_twin.png",
+              "fig8_disturbance_ff_sim.png", "fig12_13_disturbance_ff_twin.png"):
         assert (tmp_path / f).stat().st_size > 0, f
-    # Table 1's DRSMC row equals a plain train.simulate run (same gains, noise seed 0, nominal plant)
+    # Table 1's DRSMC row equals a plain train.simulate run (same gains, noise seed 0, nominal plant),
+    # in both error conventions (the paper's needs combine() to pass each law's reference through)
     m = simulate.main(["--controller", "drsmc", "--gains", str(tmp_path / "gains/seed0/drsmc.json"),
                        "--out", str(tmp_path / "sim")] + SHORT)
-    for k in ("rise_time", "settling_time", "overshoot", "ess"):
-        np.testing.assert_allclose(res["table1"]["sim_per_joint"]["drsmc"][k], evaluate.display_value(k, m[k]),
-                                   rtol=1e-7, atol=1e-12)
+    for conv in CONVS:
+        for k in ("rise_time", "settling_time", "overshoot", "ess"):
+            np.testing.assert_allclose(res["table1"][conv]["sim_per_joint"]["drsmc"][k],
+                                       evaluate.display_value(k, m[conv][k]), rtol=1e-7, atol=1e-12,
+                                       err_msg=f"{conv} {k}")
     js = json.loads((tmp_path / "metrics.json").read_text())
     rep = (tmp_path / "report.md").read_text()
-    for table, key in (("table1", "ess"), ("table1", "overshoot"), ("table2", "M_a")):
-        for where in ("sim", "twin"):
-            assert report._fmt(js[table][where]["drsmc"][key]) in rep
-    assert set(js["fig14"]["sim"]) == {"0.0", "0.5", "1.0", "4.0"}
+    assert set(js["conventions"]) == set(CONVS)
+    for conv in CONVS:
+        for table, key in (("table1", "ess"), ("table1", "overshoot"), ("table2", "M_a")):
+            for where in ("sim", "twin"):
+                assert report._fmt(js[table][conv][where]["drsmc"][key]) in rep, (conv, table, key, where)
+        assert set(js["fig14"][conv]["sim"]) == {"0.0", "0.5", "1.0", "4.0"}
+        assert set(js["table2_ff"][conv]["sim"]) == set(js["table2_ff"][conv]["twin"]) == set(reproduce.NAMES)
+        assert {"spread", "best_share"} <= set(js["robust"][conv]["disturbance"]["sim"])
+    # the TD's lag behind the sine is in the raw error, not in e1; with feed-forward the laws use q_d itself
+    t2 = {c: js["table2"][c]["sim"]["drsmc"]["M_a"] for c in CONVS}
+    assert t2["paper"] < t2["raw"]
+    assert report._fmt(js["table2_ff"]["raw"]["sim"]["drsmc"]["M_a"]) in rep
+    assert "with reference feed-forward" in rep and "errors: raw (q_d - true q)" in rep
     # disturbance-free twin and sim differ (the twin is another plant with other drives)
-    assert js["table1"]["twin"]["pid"]["ess"] != js["table1"]["sim"]["pid"]["ess"]
+    assert js["table1"]["paper"]["twin"]["pid"]["ess"] != js["table1"]["paper"]["sim"]["pid"]["ess"]
     cl = report.claims(js)
     assert len(cl) >= 30 and all(c["evidence"] and c["where"] in ("sim", "twin") for c in cl)
     assert f"Claims supported: {sum(c['supported'] for c in cl)} of {len(cl)}" in rep
-    # robustness cases: plants 1.0 and 1.1 (the nominal is always added) x 4 controllers
+    xl = report.extra_claims(js)  # listed apart, not counted
+    assert [c["claim"] for c in xl] == [f"DRSMC's M_a below PID's with reference feed-forward (raw convention, {w})"
+                                        for w in ("simulation", "hardware twin")]
+    assert not {c["claim"] for c in xl} & {c["claim"] for c in cl} and xl[0]["claim"] in rep
+    # robustness cases: plants 1.0 and 1.1 (the nominal is always added) x 4 controllers, once per convention
     rows = list(csv.DictReader(open(tmp_path / "robust_cases.csv")))
-    sim_sq = [r for r in rows if r["where"] == "sim" and r["scenario"] == "square"]
-    assert len(sim_sq) == 8 and {r["mass_scale"] for r in sim_sq} == {"1.0", "1.1"}
-    # python -m train.report rewrites the same report from metrics.json
+    for conv in CONVS:
+        sim_sq = [r for r in rows if r["where"] == "sim" and r["scenario"] == "square" and r["convention"] == conv]
+        assert len(sim_sq) == 8 and {r["mass_scale"] for r in sim_sq} == {"1.0", "1.1"}
+    # python -m train.report rewrites the same report from metrics.json, byte for byte
     (tmp_path / "report.md").unlink()
     report.main([str(tmp_path)])
-    assert (tmp_path / "report.md").read_text() == rep
+    assert (tmp_path / "report.md").read_bytes() == rep.encode()
+    # and takes a hand-written notes.md in
+    (tmp_path / "notes.md").write_text("The twin's M_a ordering flips because ...\n")
+    report.main([str(tmp_path)])
+    with_notes = (tmp_path / "report.md").read_text()
+    assert with_notes.startswith(rep.rstrip("\n"))
+    assert "## Notes on unsupported claims (written after the run)\n\nThe twin's M_a ordering flips" in with_notes
 
 
 def test_reproduce_refuses_missing_gains_and_bad_lists(tmp_path, capsys):

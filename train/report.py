@@ -4,7 +4,10 @@ and every Section 4 claim checked against the numbers.
     python -m train.report runs/reproduce     # rewrite report.md from metrics.json
 
 Nothing here is typed in except the paper's own figures (PAPER_TABLE1) and the
-claims' wording; every measured number comes from metrics.json.
+claims' wording; every measured number comes from metrics.json. The comparison
+with the paper and the claims use the paper's error convention (e1 = the law's
+own reference - the measured angle, Eq. 15); the raw convention (q_d - true q)
+is shown beside it. A hand-written <folder>/notes.md, if present, is included.
 """
 from __future__ import annotations
 
@@ -22,6 +25,36 @@ LABELS = {"rise_time": "t_r [s]", "settling_time": "t_s [s]", "overshoot": "over
           "M_p": "M_p [deg]", "M_pp": "M_p-p [deg]", "M_a": "M_a [deg]", "iae": "IAE [deg s]",
           "chattering": "chattering [Nm/step]"}
 WHERE = {"sim": "simulation", "twin": "hardware twin"}
+CONVENTIONS = ("paper", "raw")
+CONV_TITLE = {"paper": "errors: paper convention (e1 = law's reference - measured angle, Eq. 15)",
+              "raw": "errors: raw (q_d - true q)"}
+NOTES_FILE = "notes.md"
+NOTES_HEADING = "## Notes on unsupported claims (written after the run)"
+
+
+class LayoutError(ValueError):
+    pass
+
+
+def check_layout(res) -> None:
+    """metrics.json must key its measured blocks by error convention (train.reproduce since
+    the paper/raw split); an older file is refused with a clear message."""
+    bad = [b for b in ("table1", "table2", "fig14", "robust") if b in res
+           and not all(c in res[b] for c in CONVENTIONS)]
+    if bad:
+        raise LayoutError(f"metrics.json has no 'paper'/'raw' error conventions in {bad} (written by an older "
+                          "train.reproduce); rerun python -m train.reproduce")
+
+
+CONV_BLOCKS = ("table1", "table2", "table2_ff", "fig14", "tuning_seeds", "robust")
+
+
+def view(res, conv: str) -> dict:
+    """metrics.json seen in one convention: every block as train.reproduce wrote it before
+    the convention split ({"table1": {"sim": {ctrl: ...}}, ...}); the rest unchanged."""
+    if conv not in CONVENTIONS:
+        raise ValueError(f"unknown error convention {conv!r}; choose from {CONVENTIONS}")
+    return {k: (v.get(conv, {}) if k in CONV_BLOCKS else v) for k, v in res.items()}
 
 
 def _v(res, table, where, ctrl, key):
@@ -44,14 +77,22 @@ def _vals(vals, unit=""):
     return ", ".join(f"{n.upper()} {_fmt(v)}{unit}" for n, v in vals.items())
 
 
+def _cell(text: str) -> str:
+    """Text for a markdown table cell: a '|' (as in max |e|) would end the cell."""
+    return text.replace("|", "\\|")
+
+
 def _reduction(a, b):
     """percent by which b is below a"""
     return (a - b) / a * 100 if a else np.nan
 
 
-def claims(res) -> list[dict]:
-    """Each claim of the paper's Section 4: wording, where checked, verdict, evidence."""
+def claims(res, conv: str = "paper") -> list[dict]:
+    """Each claim of the paper's Section 4: wording, where checked, verdict, evidence.
+    Errors (and the step-response curve) are read in the convention `conv`, the paper's by
+    default; the actuation claims (Fig. 3/4) come from train.transfer (true angles)."""
     out = []
+    res = view(res, conv)
 
     def add(claim, where, ok, evidence):
         out.append({"claim": claim, "where": where, "supported": bool(ok), "evidence": evidence})
@@ -147,22 +188,41 @@ def claims(res) -> list[dict]:
     return out
 
 
-def _table(res, table, keys, paper=None) -> str:
+def extra_claims(res) -> list[dict]:
+    """Checks beyond the paper's claims, listed apart and not counted among them."""
+    out = []
+    ff = view(res, "raw").get("table2_ff", {})
+    for where in ("sim", "twin"):
+        if where not in ff:
+            continue
+        d, p = float(ff[where]["drsmc"].get("M_a", np.nan)), float(ff[where]["pid"].get("M_a", np.nan))
+        out.append({"claim": f"DRSMC's M_a below PID's with reference feed-forward (raw convention, {WHERE[where]})",
+                    "where": where, "supported": bool(d < p),
+                    "evidence": f"M_a DRSMC {_fmt(d)} vs PID {_fmt(p)} deg (scenario `disturbance_ff`, nominal case)"})
+    return out
+
+
+def _table(tabs, keys, paper=None) -> str:
+    """tabs: [(row suffix, {"sim": {ctrl: metrics}, "twin": ...}), ...], one row block each."""
     head = "| | " + " | ".join(n.upper() for n in NAMES) + " |"
     lines = [head, "|---" * (len(NAMES) + 1) + "|"]
-    for k in keys:
-        if paper and k in paper:
-            lines.append(f"| {LABELS[k]} paper (robot) | " + " | ".join(f"{v:.4g}" for v in paper[k]) + " |")
+    for bi, (suffix, tab) in enumerate(tabs):
+        if bi:
+            lines.append(f"| **{suffix}** |" + " |" * len(NAMES))
+        sfx = f", {suffix}" if bi else ""
+        for k in keys:
+            if paper and k in paper and not bi:
+                lines.append(f"| {LABELS[k]} paper (robot) | " + " | ".join(f"{v:.4g}" for v in paper[k]) + " |")
+            for where in ("sim", "twin"):
+                if where in tab:
+                    lines.append(f"| {LABELS[k]} {WHERE[where]}{sfx} | " + " | ".join(
+                        _fmt(float(tab[where][n].get(k, np.nan))) for n in NAMES) + " |")
         for where in ("sim", "twin"):
-            if where in res.get(table, {}):
-                lines.append(f"| {LABELS[k]} {WHERE[where]} | " + " | ".join(
-                    _fmt(_v(res, table, where, n, k)) for n in NAMES) + " |")
-    for where in ("sim", "twin"):
-        if where in res.get(table, {}):
-            div = [n.upper() for n in NAMES if res[table][where][n].get("diverged")]
-            if div:
-                lines.append(f"| diverged ({WHERE[where]}) | " + " | ".join(
-                    "yes" if n.upper() in div else "no" for n in NAMES) + " |")
+            if where in tab:
+                div = [n.upper() for n in NAMES if tab[where][n].get("diverged")]
+                if div:
+                    lines.append(f"| diverged ({WHERE[where]}{sfx}) | " + " | ".join(
+                        "yes" if n.upper() in div else "no" for n in NAMES) + " |")
     return "\n".join(lines)
 
 
@@ -175,12 +235,42 @@ def _spread_table(d, keys) -> str:
     return "\n".join(lines)
 
 
-def render(res) -> str:
+def _fig14_table(d) -> list:
+    fs0 = sorted(d.get("sim", next(iter(d.values()))), key=float)
+    L = ["| | " + " | ".join(f"{float(f):g} Hz" for f in fs0) + " |", "|---" * (len(fs0) + 1) + "|"]
+    for where, dd in d.items():
+        fs = sorted(dd, key=float)
+        for k, lab in (("M_p", "M_p [deg]"), ("M_a", "M_a [deg]"), ("max_err_last_1s", "max abs e, last 1 s [deg]")):
+            L.append(f"| {lab} {WHERE[where]} | " + " | ".join(_fmt(dd[f][k]) for f in fs) + " |")
+    return L
+
+
+def _delay_note(meta) -> str:
+    """How much of e1 the sensor delay alone makes on Table 2's sine (from the run's config)."""
+    cfg = meta.get("config", {})
+    try:
+        d = int(cfg["sensor"]["delay_steps"]) * float(cfg["arm"]["dt"])
+        sc = cfg["scenario"]["disturbance"]
+        peak = float(sc["amp_deg"]) * 2 * np.pi * float(sc["freq"]) * d
+    except (KeyError, TypeError, ValueError):
+        return ""
+    return (f" e1 is the error as the controller sees it: the measured angle lags the true one by the sensor "
+            f"delay ({d * 1e3:g} ms; on Table 2's {float(sc['amp_deg']):g} deg, {float(sc['freq']):g} Hz sine up "
+            f"to {peak:.3g} deg, mean {peak * 2 / np.pi:.3g} deg) and carries the sensor noise "
+            f"({cfg['sensor'].get('noise_std_deg', '?')} deg std), so a law that holds its measured angle on its "
+            "reference leaves the true joint that much ahead; the step times of the measured angle come "
+            f"{d * 1e3:g} ms later than the true angle's.")
+
+
+def render(res, notes: str | None = None) -> str:
+    check_layout(res)
     meta = res.get("meta", {})
     b = meta.get("budget", {})
     cl = claims(res)
+    xl = extra_claims(res)
     n_ok = sum(c["supported"] for c in cl)
     t = meta.get("timings", {})
+    P, R = view(res, "paper"), view(res, "raw")
     L = ["# Reproduction of the paper's Section 4", "",
          f"Generated by `python -m train.reproduce` on {meta.get('date', '?')} ({meta.get('device', '?')}, "
          f"jax {meta.get('jax', '?')}, drsmc_jax {meta.get('drsmc_jax', '?')}); config "
@@ -193,25 +283,39 @@ def render(res) -> str:
          "Every number below is read from `metrics.json` in this folder; the gains are in `gains/`.",
          "The paper's Table 1 is from the real robot; here 'simulation' is the nominal MJX arm and "
          "'hardware twin' the perturbed arm with the twin's drives (delay, current lag, noise, ripple, "
-         "Stribeck friction, +8 % links, 0.5 kg payload), which no tuner saw.", "",
-         f"**Claims supported: {n_ok} of {len(cl)}.**", "",
+         "Stribeck friction, +8 % links, 0.5 kg payload), which no tuner saw.",
+         "Errors are given in two conventions (see 'How the numbers are measured'): the **paper convention** "
+         "e1 = law's reference - measured angle (Eq. 15), used for the comparison with the paper and for every "
+         "verdict, and the **raw** convention q_d - true q beside it; each table says which it shows.", "",
+         f"**Claims supported: {n_ok} of {len(cl)}.** (paper convention"
+         + (f"; {len(xl)} extra checks listed apart, not counted)" if xl else ")"), "",
          "## Table 1: square-wave step response (means over the 6 joints)",
          "Figures: `fig6_7_square_sim.png` (angles and torques, simulation), `fig10_11_square_twin.png` (twin).", "",
-         _table(res, "table1", ("rise_time", "settling_time", "overshoot", "ess", "iae", "chattering"), PAPER_TABLE1),
+         f"{CONV_TITLE['paper']}; t_r, t_s and overshoot of the measured angle against the q_d step; "
+         "beside the paper's numbers:", "",
+         _table([("", P.get("table1", {}))], ("rise_time", "settling_time", "overshoot", "ess", "iae", "chattering"),
+                PAPER_TABLE1), "",
+         f"{CONV_TITLE['raw']}; t_r, t_s and overshoot of the true angle:", "",
+         _table([("", R.get("table1", {}))], ("rise_time", "settling_time", "overshoot", "ess", "iae", "chattering")),
          "", "## Table 2: disturbance rejection, Eq. 29 (Tq_i = 25 % of rated, 4 Hz, t1 = 0.5 s; sine 11.46 deg, 1 Hz)",
          "The paper gives Table 2's orderings, not numbers usable here. Figures: `fig8_disturbance_sim.png`, "
-         "`fig12_13_disturbance_twin.png` (joint errors) and `*_angles.png` (angles and torques).", "",
-         _table(res, "table2", ("M_p", "M_pp", "M_a", "iae", "chattering")), ""]
-    if res.get("fig14"):
+         "`fig12_13_disturbance_twin.png` (joint errors e1, paper convention) and `*_angles.png` (angles and "
+         "torques).", "",
+         f"{CONV_TITLE['paper']}:", "",
+         _table([("", P.get("table2", {}))], ("M_p", "M_pp", "M_a", "iae", "chattering")), "",
+         f"{CONV_TITLE['raw']}" + (
+             "; the last row block is the same case with reference feed-forward (scenario `disturbance_ff`: the "
+             "laws take the sine's analytic derivatives instead of the TD's; first tuning seed, nominal plant, "
+             "noise seed 0; figures `*_disturbance_ff_*.png`):" if R.get("table2_ff") else ":"), "",
+         _table([("", R.get("table2", {}))] + ([("with reference feed-forward", R["table2_ff"])]
+                                               if R.get("table2_ff") else []),
+                ("M_p", "M_pp", "M_a", "iae", "chattering")), ""]
+    if P.get("fig14"):
         L += ["## Fig. 14: DRSMC under disturbance frequencies d1-d4 = 0, 0.5, 1, 4 Hz",
-              "Figures: `fig14_dist_freqs_sim.png`, `fig14_dist_freqs_twin.png`.", "",
-              "| | " + " | ".join(f"{float(f):g} Hz" for f in sorted(res["fig14"]["sim"], key=float)) + " |",
-              "|---" * (len(res["fig14"]["sim"]) + 1) + "|"]
-        for where, d in res["fig14"].items():
-            fs = sorted(d, key=float)
-            for k, lab in (("M_p", "M_p [deg]"), ("M_a", "M_a [deg]"), ("max_err_last_1s", "max abs e, last 1 s [deg]")):
-                L.append(f"| {lab} {WHERE[where]} | " + " | ".join(_fmt(d[f][k]) for f in fs) + " |")
-        L.append("")
+              "Figures: `fig14_dist_freqs_sim.png`, `fig14_dist_freqs_twin.png` (e1, paper convention).", ""]
+        for conv, V in (("paper", P), ("raw", R)):
+            if V.get("fig14"):
+                L += [f"{CONV_TITLE[conv]}:", ""] + _fig14_table(V["fig14"]) + [""]
     act = res.get("actuation")
     if act:
         v = act.get("network_val", {})
@@ -220,7 +324,7 @@ def render(res) -> str:
               f"actuator's {_fmt(v.get('mae_ideal'))} Nm; RMS {_fmt(v.get('rms'))} vs {_fmt(v.get('rms_ideal'))} Nm "
               "(paper: MAE 0.297 vs 0.578). Figure: `fig3_actuation_network.png`.", "",
               "DRSMC law tuned twice (same budget), with the ideal actuator and with the network in the loop, then "
-              "run on the square wave (`fig4_transfer.png`):", "",
+              "run on the square wave (`fig4_transfer.png`; errors raw, q_d - true q, from `train.transfer`):", "",
               "| tuned with | where | t_s [s] | overshoot [%] | e_ss [deg] | t_r [s] |", "|---|---|---|---|---|---|"]
         for tag, r in act.get("transfer", {}).items():
             for where in ("sim", "twin"):
@@ -229,61 +333,95 @@ def render(res) -> str:
                          f"{_fmt(m['settling_time'])} | {_fmt(m['overshoot'])} | {_fmt(m['ess'])} | "
                          f"{_fmt(m['rise_time'])} |")
         L.append("")
-    rb = res.get("robust", {})
-    if rb:
+    if P.get("robust"):
         L += ["## Robustness: tuning seeds x noise seeds x perturbed plants",
               "Mean ± std [min, max] over all cases; plants: link mass x "
               + "/".join(sorted({f"{p['mass_scale']:g}" for p in res.get('plants', [])}))
               + ", friction (Coulomb, viscous) x "
               + "/".join(sorted({f"{p['friction_scale']:g}" for p in res.get('plants', [])}))
-              + ". Every case is in `robust_cases.csv`.", ""]
+              + ". Every case is in `robust_cases.csv` (one row per case and convention).", ""]
         for scen, keys in (("square", ("rise_time", "settling_time", "overshoot", "ess")),
                            ("disturbance", ("M_p", "M_pp", "M_a"))):
-            for where, r in rb.get(scen, {}).items():
+            for where, r in P["robust"].get(scen, {}).items():
                 L += [f"### {scen}, {WHERE[where]} ({r['cases_per_controller']} cases per controller; diverged: "
-                      + ", ".join(f"{n.upper()} {r['diverged'][n]}" for n in NAMES) + ")", "",
-                      _spread_table(r["spread"], keys), "",
-                      "Share of cases in which each controller is best: " + "; ".join(
-                          f"{LABELS[k]}: " + ", ".join(f"{n.upper()} {r['best_share'][k][n] * 100:.0f} %" for n in NAMES)
-                          for k in keys), ""]
-        ts = res.get("tuning_seeds", {})
-        if ts:
+                      + ", ".join(f"{n.upper()} {r['diverged'][n]}" for n in NAMES) + ")", ""]
+                for conv, V in (("paper", P), ("raw", R)):
+                    rc = V.get("robust", {}).get(scen, {}).get(where)
+                    if not rc:
+                        continue
+                    L += [f"{CONV_TITLE[conv]}:", "", _spread_table(rc["spread"], keys), "",
+                          "Share of cases in which each controller is best: " + "; ".join(
+                              f"{LABELS[k]}: " + ", ".join(f"{n.upper()} {rc['best_share'][k][n] * 100:.0f} %"
+                                                           for n in NAMES) for k in keys), ""]
+        if P.get("tuning_seeds"):
             L += ["### Over tuning seeds only (nominal plant, all noise seeds)", ""]
             for scen, keys in (("square", ("settling_time", "ess")), ("disturbance", ("M_pp", "M_a"))):
-                for where, d in ts.get(scen, {}).items():
-                    L += [f"{scen}, {WHERE[where]}:", "", _spread_table(d, keys), ""]
+                for where in P["tuning_seeds"].get(scen, {}):
+                    for conv, V in (("paper", P), ("raw", R)):
+                        d = V.get("tuning_seeds", {}).get(scen, {}).get(where)
+                        if d:
+                            L += [f"{scen}, {WHERE[where]}, {CONV_TITLE[conv]}:", "", _spread_table(d, keys), ""]
     L += ["## How the numbers are measured",
-          "- Tracking errors are e = q_d - q against the raw reference q_d, not against the tracking "
-          "differentiator's smoothed output: the TD's lag behind a moving reference (Eq. 5 steers towards q_d "
-          "at rest) counts against LADRC, SMC and DRSMC, while PID acts on q_d directly.",
+          "- Two error conventions. **Paper convention** (Eq. 15): e1 = ~q_d - q_a, each law's own reference "
+          "against the measured joint angle the controller saw (sensor noise and delay included). ~q_d is the "
+          "tracking differentiator's output for LADRC, SMC and DRSMC, q_d itself for PID and with reference "
+          "feed-forward. The step-response shape (t_r, t_s, overshoot) is the measured angle's against the q_d "
+          "step; e_ss, IAE, M_p, M_p-p and M_a are of e1." + _delay_note(meta),
+          "- **Raw convention**: e = q_d - q, the raw reference against the true joint angle; the TD's lag "
+          "behind a moving reference (Eq. 5 steers towards q_d at rest) counts against LADRC, SMC and DRSMC, "
+          "while PID acts on q_d directly. On Table 2's sine most of a TD-based law's raw error is this lag. "
+          "Chattering (of the torque) is the same in both.",
           "- Table 1 uses the first step of the square wave (t0 to t0 + half a period): t_r is the first time "
           "90 % of the step is covered, t_s the time after which the joint stays within 2 % of the step, "
           "'never' when it does not settle in that window; e_ss the mean |e| over the window's last 10 %.",
           "- Table 2 and Fig. 14: M_p = max |e| after t1, M_p-p and M_a over the last (up to 10) whole "
-          "disturbance cycles (Fig. 14: windows of one reference period); means over the 6 joints.",
-          "- A claim is 'supported' when the ordering or threshold it states holds for these numbers; the "
-          "wording of each claim is the paper's, its test is written out in `train/report.py`.", ""]
-    L += ["## Claims of Section 4, one by one", "", "| claim | where | verdict | numbers |", "|---|---|---|---|"]
+          "disturbance cycles (Fig. 14: windows of one reference period); means over the 6 joints. Fig. 14's "
+          "'max abs e, last 1 s' is the largest |e| of any joint over the rollout's last second.",
+          "- A claim is 'supported' when the ordering or threshold it states holds for these numbers, read in "
+          "the paper convention; the wording of each claim is the paper's, its test is written out in "
+          "`train/report.py`.", ""]
+    L += ["## Claims of Section 4, one by one", "", f"Verdicts read the {CONV_TITLE['paper'][8:]}.", "",
+          "| claim | where | verdict | numbers |", "|---|---|---|---|"]
     for c in cl:
-        L.append(f"| {c['claim']} | {WHERE.get(c['where'], c['where'])} | "
-                 f"{'supported' if c['supported'] else '**not supported**'} | {c['evidence']} |")
+        L.append(f"| {_cell(c['claim'])} | {WHERE.get(c['where'], c['where'])} | "
+                 f"{'supported' if c['supported'] else '**not supported**'} | {_cell(c['evidence'])} |")
     L.append("")
+    if xl:
+        L += ["## Extra checks (not among the paper's claims, not counted above)", "",
+              "| check | where | verdict | numbers |", "|---|---|---|---|"]
+        for c in xl:
+            L.append(f"| {_cell(c['claim'])} | {WHERE.get(c['where'], c['where'])} | "
+                     f"{'holds' if c['supported'] else '**does not hold**'} | {_cell(c['evidence'])} |")
+        L.append("")
+    if notes is not None and notes.strip():
+        L += [NOTES_HEADING, "", notes.strip(), ""]
     return "\n".join(L)
 
 
+def read_notes(out) -> str | None:
+    f = pathlib.Path(out) / NOTES_FILE
+    return f.read_text() if f.is_file() else None
+
+
 def write(out, res) -> pathlib.Path:
+    """<out>/report.md from `res`, with <out>/notes.md (if any) under NOTES_HEADING."""
     path = pathlib.Path(out) / "report.md"
     tmp = path.with_suffix(".md.tmp")
-    tmp.write_text(render(res))
+    tmp.write_text(render(res, read_notes(out)))
     tmp.replace(path)
     return path
 
 
 def claims_summary(res) -> str:
     cl = claims(res)
-    lines = [f"claims supported: {sum(c['supported'] for c in cl)} of {len(cl)}"]
+    lines = [f"claims supported: {sum(c['supported'] for c in cl)} of {len(cl)} (paper convention)"]
     for c in cl:
         lines.append(f"  [{'yes' if c['supported'] else ' no'}] ({c['where']}) {c['claim']}: {c['evidence']}")
+    xl = extra_claims(res)
+    if xl:
+        lines.append("extra checks (not counted):")
+        for c in xl:
+            lines.append(f"  [{'yes' if c['supported'] else ' no'}] ({c['where']}) {c['claim']}: {c['evidence']}")
     return "\n".join(lines)
 
 
@@ -295,6 +433,10 @@ def main(argv=None):
     if not f.is_file():
         raise SystemExit(f"error: no metrics.json in '{args.folder}' (run python -m train.reproduce first)")
     res = json.loads(f.read_text())
+    try:
+        check_layout(res)
+    except LayoutError as exc:
+        raise SystemExit(f"error: {exc}")
     path = write(args.folder, res)
     print(f"wrote {path}")
     print(claims_summary(res))

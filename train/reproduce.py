@@ -9,13 +9,21 @@ Steps, all from one config and the seeds given:
 1. tune PID, LADRC, SMC and DRSMC with the same pipeline and budget (ESO under J,
    law under J_e, joint fine-tune), once per tuning seed (--seeds);
 2. Table 1 (square wave, Figs. 6-7 / 10-11) and Table 2 (Eq. 29 disturbance,
-   Figs. 8 / 12-13), in simulation and on the hardware twin;
+   Figs. 8 / 12-13), in simulation and on the hardware twin, and Table 2 again
+   with reference feed-forward (scenario disturbance_ff, nominal case);
 3. DRSMC under disturbance frequencies 0, 0.5, 1 and 4 Hz (Fig. 14);
 4. robustness: both tables over the tuning seeds, sensor-noise seeds and
    perturbed plants (link mass x0.9/1/1.1, friction x0.7/1/1.3);
 5. the actuation network (data from the twin, Fig. 3) and the transfer
    experiment (Fig. 4);
-then writes gains/, metrics.json, metrics.csv, robust_cases.csv, *.png and report.md.
+then writes gains/, metrics.json, metrics.csv, robust_cases.csv, *.png and report.md
+(with <out>/notes.md, if present, under "Notes on unsupported claims").
+
+Every error metric is kept in two conventions (drsmc_jax.evaluate): "paper", the
+paper's e1 = law's reference ~q_d - measured angle (Eq. 15), and "raw", q_d - true q.
+metrics.json keys each measured block by convention first, then as before:
+  table1 / table2 / table2_ff: [conv][sim|twin|sim_per_joint|twin_per_joint][ctrl][metric]
+  fig14: [conv][sim|twin][freq][metric];  robust / tuning_seeds: [conv][scenario][sim|twin]...
 """
 from __future__ import annotations
 
@@ -47,6 +55,8 @@ NAMES = ("pid", "ladrc", "smc", "drsmc")
 FIG14_FREQS = (0.0, 0.5, 1.0, 4.0)
 METRICS = {"square": ("rise_time", "settling_time", "overshoot", "ess", "iae", "chattering"),
            "disturbance": ("M_p", "M_pp", "M_a", "iae", "chattering")}
+FF_SCENARIO = "disturbance_ff"  # Table 2 with reference feed-forward
+CONVENTIONS = evaluate.CONVENTIONS
 
 
 def parse(argv):
@@ -114,33 +124,46 @@ class Evaluator:
         key = (horizon, where)
         if key not in self._fns:
             run = robust.make_plant_rollout(self.arm, combine(self.ctrls), horizon, sensor=self.sensor,
-                                            actuator=self.actuators[where], record=("q", "q_ref", "tau"))
+                                            actuator=self.actuators[where],
+                                            record=("q", "q_ref", "q_meas", "q_law", "tau"))
             self._fns[key] = jax.jit(jax.vmap(run))
         return self._fns[key]
 
     def run(self, where, scenario_name, cases, gains_by_seed, plants):
         """cases: list of dicts with ctrl, tseed, plant (index into `plants`), noise, and
-        optionally dist_freq. Returns (traces batched over cases, metrics per case)."""
+        optionally dist_freq and scenario (another scenario of the same horizon than
+        `scenario_name`). Returns (traces batched over cases, metrics per case: {convention:
+        {metric: display value}})."""
         arm, cfg = self.arm, self.cfg
-        sc_cfg = dict(cfg["scenario"][scenario_name])
-        scs, sc_cfgs = [], []
+        scs, sc_cfgs, horizons = [], [], set()
         for c in cases:
-            s = dict(sc_cfg)
+            name = c.get("scenario", scenario_name)
+            s = dict(cfg["scenario"][name])
             if "dist_freq" in c:  # Fig. 14: windows of one reference period, whatever the disturbance's
                 s["dist_freq"] = c["dist_freq"]
                 s["metric_cycle_s"] = 1.0 / float(s.get("freq", 1.0))
-            ccfg = {**cfg, "scenario": {**cfg["scenario"], scenario_name: s}}  # only this scenario differs
-            sc, T = cfglib.scenario_from_config(ccfg, scenario_name, arm, jax.random.PRNGKey(c["noise"]))
+            ccfg = {**cfg, "scenario": {**cfg["scenario"], name: s}}  # only this scenario differs
+            sc, T = cfglib.scenario_from_config(ccfg, name, arm, jax.random.PRNGKey(c["noise"]))
             scs.append(sc)
             sc_cfgs.append(s)
+            horizons.add(T)
+        if len(horizons) != 1:
+            raise ValueError(f"one batch needs one horizon; these cases have {sorted(horizons)} steps")
         idx = jnp.asarray([NAMES.index(c["ctrl"]) for c in cases])
         params = tuple(stack_scenarios([gains_by_seed[c["tseed"]][n] for c in cases]) for n in NAMES)  # a pytree stack
         pl = jax.tree_util.tree_map(lambda x: jnp.asarray(x[np.asarray([c["plant"] for c in cases])]), plants)
         tr = jax.block_until_ready(self._fn(T, where)((idx, params), stack_scenarios(scs), pl))
-        per = []
+        # metrics batched over the cases that share a scenario config (one eager pass per group)
+        groups = {}
         for i, s in enumerate(sc_cfgs):
-            m = evaluate.scenario_metrics(jax.tree_util.tree_map(lambda x: x[i], tr), s, arm.dt)
-            per.append({k: np.asarray(evaluate.display_value(k, v)) for k, v in m.items()})
+            groups.setdefault(json.dumps(s, sort_keys=True, default=str), []).append(i)
+        per = [None] * len(cases)
+        for ids in groups.values():
+            sub = jax.tree_util.tree_map(lambda x: x[np.asarray(ids)], tr)
+            both = evaluate.both_conventions(sub, sc_cfgs[ids[0]], arm.dt)
+            for j, i in enumerate(ids):
+                per[i] = {c: {k: np.asarray(evaluate.display_value(k, v[j])) for k, v in m.items()}
+                          for c, m in both.items()}
         return tr, per
 
 
@@ -181,14 +204,15 @@ def best_share(rows, keys, names) -> dict:
 
 
 def plot_errors(path, traces: dict, dt, joint_names, title, t1=None):
-    """Figs. 8/12/14 style: each joint's tracking error under each run."""
+    """Figs. 8/12/14 style: each joint's tracking error e1 = law's reference - measured
+    angle (the paper convention, Eq. 15) under each run; one legend for all panels."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     nj = len(joint_names)
-    fig, axes = plt.subplots(1, nj, figsize=(3.2 * nj, 3.4), sharex=True)
+    fig, axes = plt.subplots(1, nj, figsize=(3.2 * nj, 3.8), sharex=True)
     for label, tr in traces.items():
-        e = np.rad2deg(np.asarray(tr.q_ref) - np.asarray(tr.q))
+        e = np.rad2deg(np.asarray(evaluate.error_signals(tr, "paper")[0]))
         t = np.arange(e.shape[0]) * dt
         for j in range(nj):
             axes[j].plot(t, e[:, j], lw=0.9, label=label)
@@ -196,17 +220,22 @@ def plot_errors(path, traces: dict, dt, joint_names, title, t1=None):
         axes[j].set_title(joint_names[j], fontsize=9)
         axes[j].set_xlabel("time [s]")
         if t1 is not None:
-            axes[j].axvline(t1, color="k", lw=0.5, ls=":")
-    axes[0].set_ylabel("joint error [deg]")
-    axes[0].legend(fontsize=7)
-    fig.suptitle(title)
-    fig.tight_layout()
+            axes[j].axvline(t1, color="k", lw=0.7, ls=":", label=f"disturbance onset (t1 = {t1:g} s)")
+    axes[0].set_ylabel("e1 = law ref - measured [deg]")
+    h, lab = axes[0].get_legend_handles_labels()
+    fig.legend(h, lab, loc="upper right", ncol=len(lab), fontsize=8, frameon=False)
+    fig.suptitle(title, x=0.02, ha="left")
+    fig.tight_layout(rect=(0, 0, 1, 0.92))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 def member(tr, i):
     return jax.tree_util.tree_map(lambda x: np.asarray(x[i]), tr)
+
+
+def _horizon(cfg, name, arm) -> int:
+    return int(round(float(cfg["scenario"][name]["horizon_s"]) / arm.dt))
 
 
 def experiments(args, cfg, arm, gains_by_seed, out: pathlib.Path) -> dict:
@@ -219,33 +248,52 @@ def experiments(args, cfg, arm, gains_by_seed, out: pathlib.Path) -> dict:
     nominal = plant_labels.index({"mass_scale": 1.0, "friction_scale": 1.0})
     twin_pl = robust.stack([robust.plant_params(twin_arm(arm))])
     s0 = args.seed_list[0]
-    res = {"table1": {}, "table2": {}, "fig14": {}, "tuning_seeds": {}, "robust": {}}
+    has_ff = FF_SCENARIO in cfg["scenario"]
+    blocks = ("table1", "table2") + (("table2_ff",) if has_ff else ()) + ("fig14", "tuning_seeds", "robust")
+    # every measured block is keyed by error convention first (see the module docstring)
+    res = {"conventions": dict(evaluate.CONVENTION_TITLES)} | {b: {c: {} for c in CONVENTIONS} for b in blocks}
     robust_rows = []
+    tag = {"square": {"sim": "fig6_7", "twin": "fig10_11"}, "disturbance": {"sim": "fig8", "twin": "fig12_13"}}
     for scen, table in (("square", "table1"), ("disturbance", "table2")):
         keys = METRICS[scen]
+        t1 = float(cfg["scenario"][scen].get("dist_t1", 0.5))
         for where, plants in (("sim", grid), ("twin", twin_pl)):
+            nom_pl = nominal if where == "sim" else 0
             cases = []
             for ts in args.seed_list:
                 for pi in (range(len(plant_labels)) if where == "sim" else [0]):
                     for ns in range(args.noise_seeds):
                         for n in NAMES:
                             cases.append(dict(ctrl=n, tseed=ts, plant=pi, noise=ns))
+            ff = []
             if scen == "disturbance":  # Fig. 14: DRSMC (first tuning seed) at each disturbance frequency
                 for f in FIG14_FREQS:
-                    cases.append(dict(ctrl="drsmc", tseed=s0, plant=nominal if where == "sim" else 0, noise=0,
-                                      dist_freq=f, fig14=True))
+                    cases.append(dict(ctrl="drsmc", tseed=s0, plant=nom_pl, noise=0, dist_freq=f, fig14=True))
+                if has_ff:  # Table 2 with reference feed-forward: the nominal case of every law
+                    ff = [dict(ctrl=n, tseed=s0, plant=nom_pl, noise=0, scenario=FF_SCENARIO, ff=True) for n in NAMES]
+            # the feed-forward cases ride in the same batch (one compile) when the horizons match
+            merge = bool(ff) and _horizon(cfg, FF_SCENARIO, arm) == _horizon(cfg, scen, arm)
             t0 = time.perf_counter()
-            tr, per = ev.run(where, scen, cases, gains_by_seed, plants)
-            print(f"{scen}/{where}: {len(cases)} rollouts in {time.perf_counter() - t0:.1f}s (incl. compile)",
-                  flush=True)
-            nom_pl = nominal if where == "sim" else 0
+            tr, per = ev.run(where, scen, cases + (ff if merge else []), gains_by_seed, plants)
+            if merge:
+                tr_ff, ff_idx = tr, list(range(len(cases), len(cases) + len(ff)))
+                per_ff, per = per[len(cases):], per[:len(cases)]
+            elif ff:
+                tr_ff, per_ff = ev.run(where, FF_SCENARIO, ff, gains_by_seed, plants)
+                ff_idx = list(range(len(ff)))
+            print(f"{scen}/{where}: {len(cases) + len(ff)} rollouts in {time.perf_counter() - t0:.1f}s "
+                  "(incl. compile)", flush=True)
             main = {c["ctrl"]: i for i, c in enumerate(cases)
                     if not c.get("fig14") and c["tseed"] == s0 and c["plant"] == nom_pl and c["noise"] == 0}
-            res[table][where] = {n: mean_metrics(per[i], keys) for n, i in main.items()}
-            res[table][where + "_per_joint"] = {n: {k: np.asarray(per[i][k]).tolist() for k in keys}
-                                                for n, i in main.items()}
+            for conv in CONVENTIONS:
+                res[table][conv][where] = {n: mean_metrics(per[i][conv], keys) for n, i in main.items()}
+                res[table][conv][where + "_per_joint"] = {n: {k: np.asarray(per[i][conv][k]).tolist() for k in keys}
+                                                          for n, i in main.items()}
+                if ff:
+                    res["table2_ff"][conv][where] = {c["ctrl"]: mean_metrics(m[conv], keys) for c, m in zip(ff, per_ff)}
+                    res["table2_ff"][conv][where + "_per_joint"] = {
+                        c["ctrl"]: {k: np.asarray(m[conv][k]).tolist() for k in keys} for c, m in zip(ff, per_ff)}
             traces = {n.upper(): member(tr, i) for n, i in main.items()}
-            tag = {"square": {"sim": "fig6_7", "twin": "fig10_11"}, "disturbance": {"sim": "fig8", "twin": "fig12_13"}}
             png = out / f"{tag[scen][where]}_{scen}_{where}.png"
             title = f"{scen} / {'simulation' if where == 'sim' else 'hardware twin'}"
             if scen == "square":
@@ -253,44 +301,53 @@ def experiments(args, cfg, arm, gains_by_seed, out: pathlib.Path) -> dict:
             else:
                 evaluate.plot_compare(out / f"{tag[scen][where]}_{scen}_{where}_angles.png", traces, arm.dt,
                                       arm.joint_names, title)
-                plot_errors(png, traces, arm.dt, arm.joint_names, title + ": joint errors",
-                            float(cfg["scenario"][scen].get("dist_t1", 0.5)))
+                plot_errors(png, traces, arm.dt, arm.joint_names, title + ": joint errors (paper convention)", t1)
+                if ff:
+                    plot_errors(out / f"{tag[scen][where]}_{FF_SCENARIO}_{where}.png",
+                                {c["ctrl"].upper(): member(tr_ff, i) for c, i in zip(ff, ff_idx)}, arm.dt,
+                                arm.joint_names, title + " with reference feed-forward: joint errors "
+                                "(paper convention)", t1)
             # spreads: over tuning seeds (nominal plant, all noise seeds) and over everything
-            rows = []
+            rows = {conv: [] for conv in CONVENTIONS}
             for i, c in enumerate(cases):
                 if c.get("fig14"):
                     continue
                 pl = plant_labels[c["plant"]] if where == "sim" else {"mass_scale": "twin", "friction_scale": "twin"}
-                m = mean_metrics(per[i], keys)
-                rows.append({"group": (c["tseed"], c["plant"], c["noise"]), "ctrl": c["ctrl"], "metrics": m})
-                robust_rows.append({"scenario": scen, "where": where, "tuning_seed": c["tseed"], **pl,
-                                    "noise_seed": c["noise"], "controller": c["ctrl"], **m})
-            res["robust"].setdefault(scen, {})[where] = {
-                "spread": {n: {k: spread([r["metrics"][k] for r in rows if r["ctrl"] == n]) for k in keys}
-                           for n in NAMES},
-                "best_share": best_share(rows, keys, NAMES),
-                "diverged": {n: int(sum(r["metrics"]["diverged"] for r in rows if r["ctrl"] == n)) for n in NAMES},
-                "cases_per_controller": len(rows) // len(NAMES)}
-            seed_rows = [r for r in rows if r["group"][1] == nom_pl]
-            res["tuning_seeds"].setdefault(scen, {})[where] = {
-                n: {k: spread([r["metrics"][k] for r in seed_rows if r["ctrl"] == n]) for k in keys} for n in NAMES}
+                for conv in CONVENTIONS:
+                    m = mean_metrics(per[i][conv], keys)
+                    rows[conv].append({"group": (c["tseed"], c["plant"], c["noise"]), "ctrl": c["ctrl"], "metrics": m})
+                    robust_rows.append({"scenario": scen, "where": where, "convention": conv,
+                                        "tuning_seed": c["tseed"], **pl, "noise_seed": c["noise"],
+                                        "controller": c["ctrl"], **m})
+            for conv, rw in rows.items():
+                res["robust"][conv].setdefault(scen, {})[where] = {
+                    "spread": {n: {k: spread([r["metrics"][k] for r in rw if r["ctrl"] == n]) for k in keys}
+                               for n in NAMES},
+                    "best_share": best_share(rw, keys, NAMES),
+                    "diverged": {n: int(sum(r["metrics"]["diverged"] for r in rw if r["ctrl"] == n)) for n in NAMES},
+                    "cases_per_controller": len(rw) // len(NAMES)}
+                seed_rows = [r for r in rw if r["group"][1] == nom_pl]
+                res["tuning_seeds"][conv].setdefault(scen, {})[where] = {
+                    n: {k: spread([r["metrics"][k] for r in seed_rows if r["ctrl"] == n]) for k in keys} for n in NAMES}
             if scen == "disturbance":
                 f14 = {i: c for i, c in enumerate(cases) if c.get("fig14")}
-                res["fig14"][where] = {}
+                for conv in CONVENTIONS:
+                    res["fig14"][conv][where] = {}
                 f14_traces = {}
+                last_n = int(round(1.0 / arm.dt))  # the last second
                 for i, c in f14.items():
-                    m = per[i]
-                    e = np.rad2deg(np.asarray(tr.q_ref[i]) - np.asarray(tr.q[i]))
-                    last = e[-int(round(1.0 / arm.dt)):]  # the last second
-                    res["fig14"][where][str(c["dist_freq"])] = {
-                        "M_p": float(np.mean(m["M_p"])), "M_pp": float(np.mean(m["M_pp"])),
-                        "M_a": float(np.mean(m["M_a"])), "max_err_last_1s": float(np.max(np.abs(last))),
-                        "max_err_last_1s_per_joint": np.max(np.abs(last), axis=0).tolist(),
-                        "diverged": bool(m["diverged"])}
-                    f14_traces[f"d{len(f14_traces) + 1}: {c['dist_freq']:g} Hz"] = member(tr, i)
+                    mt = member(tr, i)
+                    for conv in CONVENTIONS:
+                        m = per[i][conv]
+                        last = np.rad2deg(np.asarray(evaluate.error_signals(mt, conv)[0]))[-last_n:]
+                        res["fig14"][conv][where][str(c["dist_freq"])] = {
+                            "M_p": float(np.mean(m["M_p"])), "M_pp": float(np.mean(m["M_pp"])),
+                            "M_a": float(np.mean(m["M_a"])), "max_err_last_1s": float(np.max(np.abs(last))),
+                            "max_err_last_1s_per_joint": np.max(np.abs(last), axis=0).tolist(),
+                            "diverged": bool(m["diverged"])}
+                    f14_traces[f"d{len(f14_traces) + 1}: {c['dist_freq']:g} Hz"] = mt
                 plot_errors(out / f"fig14_dist_freqs_{where}.png", f14_traces, arm.dt, arm.joint_names,
-                            f"DRSMC under disturbance frequencies ({where})",
-                            float(cfg["scenario"][scen].get("dist_t1", 0.5)))
+                            f"DRSMC under disturbance frequencies ({where}): joint errors (paper convention)", t1)
     res["plants"] = plant_labels
     res["_robust_rows"] = robust_rows
     return res
@@ -330,26 +387,31 @@ def write_csv(path, rows, fields=None):
             w.writerow(r)
 
 
+SUMMARY_FIELDS = ["table", "convention", "where", "controller", "metric", "value"]
+
+
 def summary_rows(res) -> list:
     rows = []
-    for table in ("table1", "table2"):
-        for where in ("sim", "twin"):
-            for ctrl, m in res[table].get(where, {}).items():
+    for conv in CONVENTIONS:
+        for table in ("table1", "table2", "table2_ff"):
+            for where in ("sim", "twin"):
+                for ctrl, m in res.get(table, {}).get(conv, {}).get(where, {}).items():
+                    for k, v in m.items():
+                        rows.append({"table": table, "convention": conv, "where": where, "controller": ctrl,
+                                     "metric": k, "value": v})
+        for where, d in res["fig14"][conv].items():
+            for f, m in d.items():
                 for k, v in m.items():
-                    rows.append({"table": table, "where": where, "controller": ctrl, "metric": k, "value": v})
-    for where, d in res["fig14"].items():
-        for f, m in d.items():
-            for k, v in m.items():
-                if not isinstance(v, list):
-                    rows.append({"table": "fig14", "where": where, "controller": f"drsmc@{f}Hz", "metric": k,
-                                 "value": v})
-    for scen, d in res["robust"].items():
-        for where, r in d.items():
-            for ctrl, ms in r["spread"].items():
-                for k, s in ms.items():
-                    for stat in ("mean", "std", "min", "max"):
-                        rows.append({"table": f"robust_{scen}", "where": where, "controller": ctrl,
-                                     "metric": f"{k}_{stat}", "value": s[stat]})
+                    if not isinstance(v, list):
+                        rows.append({"table": "fig14", "convention": conv, "where": where,
+                                     "controller": f"drsmc@{f}Hz", "metric": k, "value": v})
+        for scen, d in res["robust"][conv].items():
+            for where, r in d.items():
+                for ctrl, ms in r["spread"].items():
+                    for k, s in ms.items():
+                        for stat in ("mean", "std", "min", "max"):
+                            rows.append({"table": f"robust_{scen}", "convention": conv, "where": where,
+                                         "controller": ctrl, "metric": f"{k}_{stat}", "value": s[stat]})
     return rows
 
 
@@ -397,7 +459,7 @@ def main(argv=None):
                    "jax": jax.__version__, "drsmc_jax": drsmc_jax.__version__, "host": platform.node(),
                    "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
     (out / "metrics.json").write_text(json.dumps(res, indent=1, default=float))
-    write_csv(out / "metrics.csv", summary_rows(res), ["table", "where", "controller", "metric", "value"])
+    write_csv(out / "metrics.csv", summary_rows(res), SUMMARY_FIELDS)
     write_csv(out / "robust_cases.csv", robust_rows)
     path = report.write(out, res)
     print(f"reproduction done in {timings['total_s']:.0f}s; wrote {out}/metrics.json, metrics.csv, "

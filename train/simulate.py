@@ -6,6 +6,10 @@
 --compare runs every registered controller on the same scenario in one
 batched rollout and prints a table like the paper's Table 1 (and Table 2 when
 the scenario has a disturbance).
+
+Every table is printed twice, in the paper's error convention first (e1 = the
+law's own reference ~q_d - the measured angle, Eq. 15) and then raw (q_d - the
+true angle); the JSON holds both, {"paper": ..., "raw": ..., "units": ...}.
 """
 from __future__ import annotations
 
@@ -29,31 +33,42 @@ def _member(trace, i):
     return jax.tree_util.tree_map(lambda x: x[i], trace)
 
 
+def _display(m: dict) -> dict:
+    return {k: np.asarray(evaluate.display_value(k, v)).tolist() for k, v in m.items()}
+
+
+def _units(m: dict) -> dict:
+    return {"units": {k: evaluate.UNITS[k] for k in m if k in evaluate.UNITS},
+            "conventions": dict(evaluate.CONVENTION_TITLES)}
+
+
 def compare(args, cfg, arm, scenario, horizon, sensor) -> dict:
     names = controllers.names()
     ctrls = tuple(controllers.make(n, arm) for n in names)
     params = []
     for c in ctrls:
         f = pathlib.Path(args.gains_dir) / f"{c.name}.json" if args.gains_dir else None
-        params.append(load_gains(f, c, arm.nj) if f is not None and f.is_file() else cfglib.default_gains(cfg, c, arm.nj))
-    run = make_rollout(arm, combine(ctrls), horizon, sensor=sensor, record=("q", "q_ref", "tau", "tau_cmd"))
+        params.append(load_gains(f, c, arm.nj) if f is not None and f.is_file() else cfglib.default_gains(cfg, c, arm.nj, arm))
+    run = make_rollout(arm, combine(ctrls), horizon, sensor=sensor,
+                       record=("q", "q_ref", "q_meas", "q_law", "tau", "tau_cmd"))
     run = jax.jit(jax.vmap(run, in_axes=((0, None), None)))
     t0 = time.perf_counter()
     tr = jax.block_until_ready(run((jax.numpy.arange(len(ctrls)), tuple(params)), scenario))
     wall = time.perf_counter() - t0
     sc_cfg = cfg["scenario"][args.scenario]
     traces = {n: _member(tr, i) for i, n in enumerate(names)}
-    per = {n: evaluate.scenario_metrics(traces[n], sc_cfg, arm.dt) for n in names}
+    per = {c: {n: evaluate.scenario_metrics(traces[n], sc_cfg, arm.dt, c) for n in names}
+           for c in evaluate.CONVENTIONS}
     print(f"compare on '{args.scenario}' ({horizon} steps, {len(names)} controllers in one batched rollout, "
           f"{wall:.1f}s incl. compile; means over {arm.nj} joints)")
-    print(evaluate.format_compare_table(per))
+    print("\n\n".join(evaluate.format_compare_table(per[c], c) for c in evaluate.CONVENTIONS))
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     png = out / f"compare_{args.scenario}.png"
     evaluate.plot_compare(png, traces, arm.dt, arm.joint_names, f"comparison / {args.scenario}")
     js = out / f"compare_{args.scenario}.json"
-    js.write_text(json.dumps({n: {k: np.asarray(evaluate.display_value(k, v)).tolist() for k, v in m.items()}
-                              for n, m in per.items()}, indent=1))
+    js.write_text(json.dumps({c: {n: _display(m) for n, m in per[c].items()} for c in evaluate.CONVENTIONS}
+                             | _units(per["paper"][names[0]]), indent=1))
     print(f"wrote {png} and {js}")
     return per
 
@@ -76,23 +91,23 @@ def main(argv=None) -> dict:
         if args.compare:
             return compare(args, cfg, arm, scenario, horizon, sensor)
         ctrl = controllers.make(args.controller, arm)
-        params = load_gains(args.gains, ctrl, arm.nj) if args.gains else cfglib.default_gains(cfg, ctrl, arm.nj)
+        params = load_gains(args.gains, ctrl, arm.nj) if args.gains else cfglib.default_gains(cfg, ctrl, arm.nj, arm)
     except (cfglib.ConfigError, GainsError, FileNotFoundError, ValueError) as exc:
         fail(str(exc))
     run = jax.jit(make_rollout(arm, ctrl, horizon, sensor=sensor))
     t0 = time.perf_counter()
     trace = jax.block_until_ready(run(params, scenario))
     wall = time.perf_counter() - t0
-    m = evaluate.scenario_metrics(trace, cfg["scenario"][args.scenario], arm.dt)
+    m = evaluate.both_conventions(trace, cfg["scenario"][args.scenario], arm.dt)
     print(f"{args.controller} on '{args.scenario}' ({horizon} steps, {wall:.1f}s incl. compile)"
-          f"{'  DIVERGED' if m['diverged'] else ''}")
-    print(evaluate.format_joint_table(m, arm.joint_names))
+          f"{'  DIVERGED' if m['raw']['diverged'] else ''}")
+    print("\n\n".join(evaluate.format_joint_table(m[c], arm.joint_names, c) for c in evaluate.CONVENTIONS))
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     png = out / f"{args.controller}_{args.scenario}.png"
     evaluate.plot_trace(png, trace, arm.dt, arm.joint_names, f"{args.controller} / {args.scenario}")
     js = out / f"{args.controller}_{args.scenario}.json"
-    js.write_text(json.dumps({k: np.asarray(evaluate.display_value(k, v)).tolist() for k, v in m.items()}, indent=1))
+    js.write_text(json.dumps({c: _display(m[c]) for c in evaluate.CONVENTIONS} | _units(m["paper"]), indent=1))
     print(f"wrote {png} and {js}")
     return m
 
