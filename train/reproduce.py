@@ -105,7 +105,7 @@ def tune_seed(args, cfg, arm, seed: int, out: pathlib.Path) -> dict:
 
 
 def load_all(arm, paths: dict) -> dict:
-    return {n: load_gains(p, controllers.make(n, arm), arm.nj) for n, p in paths.items()}
+    return {n: load_gains(p, controllers.make(n, arm), arm) for n, p in paths.items()}
 
 
 # ------------------------------------------------------------------------- evaluation

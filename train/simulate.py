@@ -46,9 +46,13 @@ def compare(args, cfg, arm, scenario, horizon, sensor) -> dict:
     names = controllers.names()
     ctrls = tuple(controllers.make(n, arm) for n in names)
     params = []
+    if args.gains_dir and not pathlib.Path(args.gains_dir).is_dir():
+        raise FileNotFoundError(f"--gains-dir: no such folder '{args.gains_dir}'")
     for c in ctrls:
         f = pathlib.Path(args.gains_dir) / f"{c.name}.json" if args.gains_dir else None
-        params.append(load_gains(f, c, arm.nj) if f is not None and f.is_file() else cfglib.default_gains(cfg, c, arm.nj, arm))
+        if f is not None and not f.is_file():
+            print(f"{c.name}: no {f}, using the config's default gains")
+        params.append(load_gains(f, c, arm) if f is not None and f.is_file() else cfglib.default_gains(cfg, c, arm.nj, arm))
     run = make_rollout(arm, combine(ctrls), horizon, sensor=sensor,
                        record=("q", "q_ref", "q_meas", "q_law", "tau", "tau_cmd"))
     run = jax.jit(jax.vmap(run, in_axes=((0, None), None)))
@@ -91,7 +95,7 @@ def main(argv=None) -> dict:
         if args.compare:
             return compare(args, cfg, arm, scenario, horizon, sensor)
         ctrl = controllers.make(args.controller, arm)
-        params = load_gains(args.gains, ctrl, arm.nj) if args.gains else cfglib.default_gains(cfg, ctrl, arm.nj, arm)
+        params = load_gains(args.gains, ctrl, arm) if args.gains else cfglib.default_gains(cfg, ctrl, arm.nj, arm)
     except (cfglib.ConfigError, GainsError, FileNotFoundError, ValueError) as exc:
         fail(str(exc))
     run = jax.jit(make_rollout(arm, ctrl, horizon, sensor=sensor))

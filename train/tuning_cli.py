@@ -51,7 +51,7 @@ def load_base(path, cfg, arm, controller):
     ctrl = controllers.make(controller, arm)
     if path:
         try:
-            return load_gains(path, ctrl, arm.nj)
+            return load_gains(path, ctrl, arm)
         except GainsError as exc:
             fail(str(exc))
     return cfglib.default_gains(cfg, ctrl, arm.nj, arm)
@@ -62,7 +62,7 @@ def _one(params):
 
 
 def summary_table(names, before, after, label: str) -> str:
-    head = f"{'joint':<14}{label + ' default':>16}{label + ' tuned':>16}{'change':>10}"
+    head = f"{'joint':<14}{label + ' start':>16}{label + ' tuned':>16}{'change':>10}"
     rows = [head, "-" * len(head)]
     for j, n in enumerate(names):
         ch = (after[j] - before[j]) / abs(before[j]) * 100 if np.isfinite(before[j]) and before[j] != 0 else np.nan
