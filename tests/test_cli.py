@@ -18,7 +18,8 @@ def test_simulate_default_writes_plot_and_metrics(tmp_path, capsys):
         out.index("errors: raw (q_d - true q)")
     assert i_paper < i_raw
     assert (tmp_path / "pid_square.png").stat().st_size > 10_000
-    js = json.loads((tmp_path / "pid_square.json").read_text())
+    text = (tmp_path / "pid_square.json").read_text()
+    js = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict JSON constant {c}"))
     assert set(js) == {"paper", "raw", "units", "conventions"} and js["units"]["rise_time"] == "s"
     assert js["units"]["ess"] == "deg" and "chattering" in js["units"]
     for conv in ("paper", "raw"):

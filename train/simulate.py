@@ -13,7 +13,6 @@ true angle); the JSON holds both, {"paper": ..., "raw": ..., "units": ...}.
 """
 from __future__ import annotations
 
-import json
 import pathlib
 import time
 
@@ -22,7 +21,7 @@ import jax
 import numpy as np
 
 from drsmc_jax import config as cfglib
-from drsmc_jax import controllers, evaluate
+from drsmc_jax import controllers, evaluate, io_util
 from drsmc_jax.gains import GainsError, load_gains
 from drsmc_jax.controllers.base import combine
 from drsmc_jax.loop import make_rollout
@@ -35,6 +34,10 @@ def _member(trace, i):
 
 def _display(m: dict) -> dict:
     return {k: np.asarray(evaluate.display_value(k, v)).tolist() for k, v in m.items()}
+
+
+# inf in a metric means the joint never reached 90 % / never settled in the window
+NEVER = {"inf": "never", "-inf": "never", "nan": "undefined"}
 
 
 def _units(m: dict) -> dict:
@@ -71,8 +74,8 @@ def compare(args, cfg, arm, scenario, horizon, sensor) -> dict:
     png = out / f"compare_{args.scenario}.png"
     evaluate.plot_compare(png, traces, arm.dt, arm.joint_names, f"comparison / {args.scenario}")
     js = out / f"compare_{args.scenario}.json"
-    js.write_text(json.dumps({c: {n: _display(m) for n, m in per[c].items()} for c in evaluate.CONVENTIONS}
-                             | _units(per["paper"][names[0]]), indent=1))
+    io_util.write_json_atomic(js, {c: {n: _display(m) for n, m in per[c].items()} for c in evaluate.CONVENTIONS}
+                              | _units(per["paper"][names[0]]), reasons=NEVER, indent=1)
     print(f"wrote {png} and {js}")
     return per
 
@@ -111,7 +114,8 @@ def main(argv=None) -> dict:
     png = out / f"{args.controller}_{args.scenario}.png"
     evaluate.plot_trace(png, trace, arm.dt, arm.joint_names, f"{args.controller} / {args.scenario}")
     js = out / f"{args.controller}_{args.scenario}.json"
-    js.write_text(json.dumps({c: _display(m[c]) for c in evaluate.CONVENTIONS} | _units(m["paper"]), indent=1))
+    io_util.write_json_atomic(js, {c: _display(m[c]) for c in evaluate.CONVENTIONS} | _units(m["paper"]),
+                              reasons=NEVER, indent=1)
     print(f"wrote {png} and {js}")
     return m
 
