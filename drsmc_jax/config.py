@@ -97,6 +97,9 @@ NONNEG_INTS = ("sensor.delay_steps", "tune.elite", "tune.refine_steps", "tune.ev
 POSITIVE = ("arm.dt", "arm.v_eps", "arm.r0_frac", "tune.horizon_s")
 NONNEG = ("sensor.noise_std_deg", "tune.bl_gain_max", "tune.mutation_scale")
 FRACTIONS = ("tune.crossover_fraction", "tune.migration_fraction", "tune.mutation_shrink", "tune.train.dist_prob")
+RANGES = ((POSITIVE_INTS, lambda v: v >= 1, "an integer >= 1"), (NONNEG_INTS, lambda v: v >= 0, "an integer >= 0"),
+          (POSITIVE, lambda v: v > 0, "a number > 0"), (NONNEG, lambda v: v >= 0, "a number >= 0"),
+          (FRACTIONS, lambda v: 0 <= v <= 1, "a number in [0, 1]"))
 # scenario keys: "num" one number, "nums" a number or one per joint
 SCENARIO_TYPES = {"horizon_s": "num", "form": "str", "amp_deg": "nums", "freq": "nums", "t0": "nums",
                   "dist_tq_frac": "num", "dist_freq": "num", "dist_t1": "num", "dist_const": "num",
@@ -285,26 +288,11 @@ def validate(cfg: dict) -> None:
     for k, v in cfg.items():
         if k in ref and k not in FREE_TABLES:
             _check_like(k, v, ref[k])
-    for f in POSITIVE_INTS:
-        v = _get(cfg, f)
-        if v is not None and v < 1:
-            raise _bad(f, v, "an integer >= 1")
-    for f in NONNEG_INTS:
-        v = _get(cfg, f)
-        if v is not None and v < 0:
-            raise _bad(f, v, "an integer >= 0")
-    for f in POSITIVE:
-        v = _get(cfg, f)
-        if v is not None and not v > 0:
-            raise _bad(f, v, "a number > 0")
-    for f in NONNEG:
-        v = _get(cfg, f)
-        if v is not None and v < 0:
-            raise _bad(f, v, "a number >= 0")
-    for f in FRACTIONS:
-        v = _get(cfg, f)
-        if v is not None and not 0 <= v <= 1:
-            raise _bad(f, v, "a number in [0, 1]")
+    for fields, ok, expected in RANGES:
+        for f in fields:
+            v = _get(cfg, f)
+            if v is not None and not ok(v):
+                raise _bad(f, v, expected)
     dt = float(cfg["arm"]["dt"])
     if cfg["tune"]["horizon_s"] < dt:
         raise _bad("tune.horizon_s", cfg["tune"]["horizon_s"], f"at least one control step ({dt} s)")

@@ -14,8 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from drsmc_jax import metrics
-
-CONVENTIONS = ("paper", "raw")
+from drsmc_jax.objectives import ERROR_CONVENTIONS as CONVENTIONS  # the same two J_e is written on
 CONVENTION_TITLES = {"paper": "errors: paper convention (e1 = law's reference - measured angle, Eq. 15)",
                      "raw": "errors: raw (q_d - true q)"}
 

@@ -56,13 +56,17 @@ class LawWeights(NamedTuple):
 ERROR_CONVENTIONS = ("paper", "raw")
 
 
+def check_errors(w: LawWeights) -> None:
+    if w.errors not in ERROR_CONVENTIONS:
+        raise ValueError(f"law_weights.errors must be one of {ERROR_CONVENTIONS}, got {w.errors!r}")
+
+
 def law_errors(w: LawWeights, q, dq, q_meas, q_ref, dq_ref, q_law, dq_law):
     """(e1, e2) in the convention `w.errors`."""
+    check_errors(w)
     if w.errors == "paper":
         return q_law - q_meas, dq_law - dq
-    if w.errors == "raw":
-        return q_ref - q, dq_ref - dq
-    raise ValueError(f"law_weights.errors must be one of {ERROR_CONVENTIONS}, got {w.errors!r}")
+    return q_ref - q, dq_ref - dq
 
 
 def eso_objective(z, q, dq, u, b0, dt: float, w: ESOWeights = ESOWeights()):
@@ -102,8 +106,7 @@ def law_reducer(dt: float, horizon: int, w: LawWeights = LawWeights(), u_scale=1
     Returns a loop.Reducer whose result is (J_e, {"J1", "J2", "J3", "J4"}), each (nj,)."""
     from drsmc_jax.loop import Reducer
 
-    if w.errors not in ERROR_CONVENTIONS:
-        raise ValueError(f"law_weights.errors must be one of {ERROR_CONVENTIONS}, got {w.errors!r}")
+    check_errors(w)  # before tracing, so a bad name fails where the reducer is built
     k0 = min(int(round(w.T0 / dt)), horizon - 1)
     k1 = max(0, horizon - max(1, int(round(w.dT / dt))))
     n3 = horizon - k1

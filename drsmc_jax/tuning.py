@@ -117,9 +117,7 @@ def settings_from_config(cfg: dict) -> TuneSettings:
             law_w=objectives.LawWeights(**{k: (str(v) if k == "errors" else float(v))
                                            for k, v in t["law_weights"].items()}),
             unroll=int(t.get("unroll", 1)), bl_gain_max=float(t.get("bl_gain_max", 0.5)))
-        if s.law_w.errors not in objectives.ERROR_CONVENTIONS:
-            raise ValueError(f"law_weights.errors must be one of {objectives.ERROR_CONVENTIONS}, "
-                             f"got {s.law_w.errors!r}")
+        objectives.check_errors(s.law_w)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"config [tune]: {exc}") from exc
     if s.n_scenarios < 1 or s.n_val_scenarios < 1 or s.horizon_s <= 0 or s.unroll < 1:

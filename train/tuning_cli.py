@@ -108,11 +108,13 @@ def run_stage(args, cfg, arm, settings, stage: tuning.Stage, controller: str, ta
         print(f"gradient refinement ({settings.refine_steps} steps, smooth surrogates): "
               f"objective {l0:.5g} -> {l1:.5g}")
         candidates["GA pick + gradient refinement"] = decode(g2)
-    J_def = np.asarray(stage.evaluate(_one(base)))[0]  # the stage's own objective (J or J_e)
     evaluate = closed_loop_evaluate(cfg, arm, settings, stage, controller, actuator)
     g = tuning.guard(evaluate, base, candidates, mix_fields=stage.space.names)
     tuned = g.params
-    J_tun = np.asarray(stage.evaluate(_one(tuned)))[0]
+    if evaluate is stage.evaluate:  # a law stage: its own objective is the guard's J_e
+        J_def, J_tun = g.J_start, g.J_kept
+    else:  # the stage's own objective (J)
+        J_def, J_tun = (np.asarray(stage.evaluate(_one(p)))[0] for p in (base, tuned))
     ctrl = controllers.make(controller, arm)
     try:
         ctrl.check(jax.tree_util.tree_map(np.asarray, tuned))
