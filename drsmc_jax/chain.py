@@ -1,17 +1,10 @@
 """Rigid-body dynamics of a serial chain of hinge joints, written out for JAX.
 
 The model-based laws (SMC, DRSMC) need D(q) and C0(q,dq)dq + G0(q) every
-control step. MJX computes them with its general tree algorithms (a scan per
-tree level, gathers and scatters); for a serial arm the same quantities are a
-handful of dense (bodies x joints x 3) array operations:
-
-  Jv[i, j] = a_j x (c_i - p_j),  Jw[i, j] = a_j          (j drives body i)
-  D        = sum_i m_i Jv_i^T Jv_i + Jw_i^T I_i Jw_i + diag(armature)
-  G0       = -sum_i m_i Jv_i^T g
-  C0 dq    = sum_i Jv_i^T m_i a_i + Jw_i^T (I_i alpha_i + w_i x I_i w_i)
-
-with a_i, alpha_i the body's linear (at its centre of mass) and angular
-accelerations at zero joint acceleration. Kinematics follow MuJoCo's
+control step, and the fused plant step (plant.py) needs them every physics
+step. MJX computes them with its general tree algorithms (a scan per tree
+level, gathers and scatters); for a serial arm they are a few thousand scalar
+operations written out once per model. Kinematics follow MuJoCo's
 conventions (body_pos/quat in the parent, joint anchor and axis in the body,
 inertia at body_ipos/iquat), so the result equals MuJoCo's qM and qfrc_bias
 (tested against the C engine to round-off).
@@ -42,78 +35,211 @@ def supported(m: mujoco.MjModel) -> str | None:
     return None
 
 
-def make_dynamics(m: mujoco.MjModel):
-    """`dynamics(q, dq) -> (D (nv, nv), C0 dq + G0 (nv,))` for a serial hinge chain.
+# Straight-line scalar algebra. Under `vmap` each scalar is a (batch,) vector, so
+# a whole control step becomes a few elementwise loop fusions; an array form (tiny
+# batched dots, stacks and slices) splits into many small kernels instead: the
+# same plant step measured 0.52 M steps/s that way against 1.72 M written like
+# this (2-core CPU, batch 1024, float32). Constants (the model's frames and axes,
+# and every 0 and 1 in them) are folded at trace time.
 
-    The model's parameters are read once (numpy constants); raise ValueError for
-    a model outside `supported`.
+def _c(x) -> bool:
+    return isinstance(x, float)
+
+
+def _add(a, b):
+    if _c(a) and a == 0.0:
+        return b
+    if _c(b) and b == 0.0:
+        return a
+    return a + b
+
+
+def _sub(a, b):
+    if _c(b) and b == 0.0:
+        return a
+    if _c(a) and a == 0.0:
+        return -b
+    return a - b
+
+
+def _mul(a, b):
+    if (_c(a) and a == 0.0) or (_c(b) and b == 0.0):
+        return 0.0
+    if _c(a) and a == 1.0:
+        return b
+    if _c(b) and b == 1.0:
+        return a
+    return a * b
+
+
+def _sum(xs):
+    out = 0.0
+    for x in xs:
+        out = _add(out, x)
+    return out
+
+
+def _dot(u, v):
+    return _sum(_mul(a, b) for a, b in zip(u, v))
+
+
+def _vadd(u, v):
+    return tuple(_add(a, b) for a, b in zip(u, v))
+
+
+def _vsub(u, v):
+    return tuple(_sub(a, b) for a, b in zip(u, v))
+
+
+def _vscale(s, u):
+    return tuple(_mul(s, a) for a in u)
+
+
+def _cross(u, v):
+    return (_sub(_mul(u[1], v[2]), _mul(u[2], v[1])), _sub(_mul(u[2], v[0]), _mul(u[0], v[2])),
+            _sub(_mul(u[0], v[1]), _mul(u[1], v[0])))
+
+
+def _mv(A, v):
+    return tuple(_dot(row, v) for row in A)
+
+
+def _mm(A, B):
+    cols = list(zip(*B))
+    return tuple(tuple(_dot(row, col) for col in cols) for row in A)
+
+
+def _const(a) -> tuple:
+    a = np.asarray(a, float)
+    return tuple(_const(x) for x in a) if a.ndim else float(a)
+
+
+def make_dynamics(m: mujoco.MjModel, stacked: bool = True):
+    """`dynamics(q, dq, body=None) -> (D (nv, nv), C0 dq + G0 (nv,))` for a serial hinge chain.
+
+    Recursive Newton-Euler for the bias and composite rigid bodies for D, in
+    world-frame spatial vectors (angular part, then the linear velocity of the
+    body point at the world origin), as straight-line scalar code. With
+    `stacked=False` D and the bias come back as nested lists of scalars.
+    `body`, when given, is (body_mass (nbody,), body_inertia (nbody, 3),
+    body_ipos (nbody, 3)), possibly traced: a plant whose inertial parameters
+    differ from `m` (the robustness grid) without a new model; the geometry
+    (frames, axes) always comes from `m`. ValueError for a model outside
+    `supported`.
     """
     why = supported(m)
     if why:
         raise ValueError(f"chain dynamics: {why}")
     nb, nv = m.nbody, m.nv
     joint_of = {int(b): j for j, b in enumerate(m.jnt_bodyid)}
-    body_R = [_quat_mat(m.body_quat[i]) for i in range(nb)]
-    inert_R = [_quat_mat(m.body_iquat[i]) for i in range(nb)]
-    # bodies that move and have mass: the rest cannot contribute
-    movers = [i for i in range(1, nb) if any(b <= i for b in joint_of) and m.body_mass[i] > 0]
-    n_drive = np.array([sum(1 for b in joint_of if b <= i) for i in movers])
-    mask = (np.arange(nv)[None, :] < n_drive[:, None]).astype(float)  # (nbody', nv): joint j drives body i
-    mass = np.array([m.body_mass[i] for i in movers])
-    armature = np.array(m.dof_armature, float)
-    gravity = np.array(m.opt.gravity, float)
-    qpos0 = np.array(m.qpos0, float)
+    drive = {}  # body -> the last joint that moves it
+    for i in range(1, nb):
+        js = [j for b, j in joint_of.items() if b <= i]
+        if js and m.body_mass[i] > 0:
+            drive[i] = max(js)
+    body_R = [_const(_quat_mat(m.body_quat[i])) for i in range(nb)]
+    inert_R = [_const(_quat_mat(m.body_iquat[i])) for i in range(nb)]
+    armature = [float(x) for x in m.dof_armature]
+    gravity = _const(m.opt.gravity)
+    qpos0 = [float(x) for x in m.qpos0]
 
-    def rot(axis, angle):  # Rodrigues: rotation by `angle` about the unit `axis` (body frame)
+    def rot(axis, angle):  # Rodrigues, with the unit axis a constant
         k = np.asarray(axis, float) / np.linalg.norm(axis)
         K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-        s, c = jnp.sin(angle), jnp.cos(angle)
-        return np.eye(3) + s * K + (1 - c) * (K @ K)
+        K2 = K @ K
+        s, c1 = jnp.sin(angle), 1.0 - jnp.cos(angle)
+        return tuple(tuple(_add(_add(float(i == j), _mul(float(K[i, j]), s)), _mul(float(K2[i, j]), c1))
+                           for j in range(3)) for i in range(3))
 
-    def kinematics(q):
-        dt = q.dtype
-        R, x = jnp.eye(3, dtype=dt), jnp.zeros(3, dt)
-        axes, anchors, coms, inertias = [None] * nv, [None] * nv, {}, {}
+    def dynamics(q, dq, body=None):
+        qs = [q[j] for j in range(nv)]
+        dqs = [dq[j] for j in range(nv)]
+        if body is None:
+            mass = [float(x) for x in m.body_mass]
+            inertia, ipos = _const(m.body_inertia), _const(m.body_ipos)
+        else:
+            bm, bi, bp = body
+            mass = [bm[i] for i in range(nb)]
+            inertia = [[bi[i, k] for k in range(3)] for i in range(nb)]
+            ipos = [[bp[i, k] for k in range(3)] for i in range(nb)]
+        # kinematics
+        R, x = _const(np.eye(3)), (0.0, 0.0, 0.0)
+        axis, anchor, com, Ic = [None] * nv, [None] * nv, {}, {}
         for i in range(1, nb):
-            x = x + R @ m.body_pos[i].astype(dt)
-            R = R @ body_R[i].astype(dt)
+            x = _vadd(x, _mv(R, _const(m.body_pos[i])))
+            R = _mm(R, body_R[i])
             j = joint_of.get(i)
             if j is not None:
-                jp = m.jnt_pos[j].astype(dt)
-                anchor = x + R @ jp
-                axes[j] = R @ m.jnt_axis[j].astype(dt)
-                anchors[j] = anchor
-                R = R @ rot(m.jnt_axis[j], q[j] - qpos0[j]).astype(dt)
-                x = anchor - R @ jp
-            coms[i] = x + R @ m.body_ipos[i].astype(dt)
-            Ri = R @ inert_R[i].astype(dt)
-            inertias[i] = (Ri * m.body_inertia[i].astype(dt)) @ Ri.T
-        return (jnp.stack(axes), jnp.stack(anchors), jnp.stack([coms[i] for i in movers]),
-                jnp.stack([inertias[i] for i in movers]))
+                jp = _const(m.jnt_pos[j])
+                anchor[j] = _vadd(x, _mv(R, jp))
+                axis[j] = _mv(R, _const(m.jnt_axis[j]))
+                R = _mm(R, rot(m.jnt_axis[j], _sub(qs[j], qpos0[j])))
+                x = _vsub(anchor[j], _mv(R, jp))
+            if i in drive:
+                com[i] = _vadd(x, _mv(R, tuple(ipos[i])))
+                Ri = _mm(R, inert_R[i])
+                RiD = tuple(tuple(_mul(Ri[r][k], inertia[i][k]) for k in range(3)) for r in range(3))
+                Ic[i] = _mm(RiD, tuple(zip(*Ri)))
+        # joint motion axes S_j = (a_j, p_j x a_j)
+        S = [(axis[j], _cross(anchor[j], axis[j])) for j in range(nv)]
 
-    def dynamics(q, dq):
+        def inertia_about_origin(i):  # (mass, first moment h = m c, I_O = I_c + m ([c]^2 E - c c^T))
+            c, mi = com[i], mass[i]
+            cc = _dot(c, c)
+            I_O = tuple(tuple(_add(Ic[i][r][k], _mul(mi, _sub(cc if r == k else 0.0, _mul(c[r], c[k]))))
+                              for k in range(3)) for r in range(3))
+            return mi, _vscale(mi, c), I_O
+
+        def apply_inertia(M, h, I_O, v):  # spatial inertia times motion (w, v0)
+            w, v0 = v
+            return (_vadd(_mv(I_O, w), _cross(h, v0)), _vsub(_vscale(M, v0), _cross(h, w)))
+
+        def add6(u, v):
+            return (_vadd(u[0], v[0]), _vadd(u[1], v[1]))
+
+        def cross_m(v, u):  # motion x motion
+            return (_cross(v[0], u[0]), _vadd(_cross(v[0], u[1]), _cross(v[1], u[0])))
+
+        def cross_f(v, f):  # motion x force
+            return (_vadd(_cross(v[0], f[0]), _cross(v[1], f[1])), _cross(v[0], f[1]))
+
+        def proj(Sj, f):  # S_j . f
+            return _add(_dot(Sj[0], f[0]), _dot(Sj[1], f[1]))
+
+        zero = ((0.0,) * 3, (0.0,) * 3)
+        # velocities and bias accelerations (qacc = 0, the base accelerating against gravity)
+        vel, acc = [None] * nv, [None] * nv
+        v, a = zero, ((0.0,) * 3, tuple(-g for g in gravity))
+        for j in range(nv):
+            vj = (_vscale(dqs[j], S[j][0]), _vscale(dqs[j], S[j][1]))
+            v = add6(v, vj)
+            a = add6(a, cross_m(v, vj))
+            vel[j], acc[j] = v, a
+        inert = {i: inertia_about_origin(i) for i in drive}
+        body_force = {}
+        for i, j in drive.items():
+            M, h, I_O = inert[i]
+            body_force[i] = add6(apply_inertia(M, h, I_O, acc[j]),
+                                 cross_f(vel[j], apply_inertia(M, h, I_O, vel[j])))
+        # backward pass: forces and composite inertias of everything beyond joint j
+        bias, D = [0.0] * nv, [[0.0] * nv for _ in range(nv)]
+        F, comp = zero, (0.0, (0.0,) * 3, ((0.0,) * 3,) * 3)
+        for j in reversed(range(nv)):
+            for i in (b for b, dj in drive.items() if dj == j):
+                F = add6(F, body_force[i])
+                M, h, I_O = inert[i]
+                comp = (_add(comp[0], M), _vadd(comp[1], h),
+                        tuple(_vadd(comp[2][r], I_O[r]) for r in range(3)))
+            bias[j] = proj(S[j], F)
+            Fj = apply_inertia(*comp, S[j])
+            for k in range(j + 1):
+                D[k][j] = proj(S[k], Fj)
+                D[j][k] = D[k][j]
+            D[j][j] = _add(D[j][j], armature[j])
+        if not stacked:  # nested lists of scalars, for straight-line code downstream
+            return D, bias
         dt = q.dtype
-        a, p, c, I = kinematics(q)  # (nv,3), (nv,3), (nb',3), (nb',3,3)
-        mk = jnp.asarray(mask, dt)
-        ms = jnp.asarray(mass, dt)
-        Jv = mk[..., None] * jnp.cross(a[None], c[:, None] - p[None])  # (nb', nv, 3)
-        Jw = mk[..., None] * a[None]
-        D = (jnp.einsum("i,ijk,ilk->jl", ms, Jv, Jv) + jnp.einsum("ijk,ikm,ilm->jl", Jw, I, Jw)
-             + jnp.diag(jnp.asarray(armature, dt)))
-        G = -jnp.einsum("i,ijk,k->j", ms, Jv, jnp.asarray(gravity, dt))
-        w = jnp.einsum("ijk,j->ik", Jw, dq)  # body angular velocities
-        vc = jnp.einsum("ijk,j->ik", Jv, dq)  # centre-of-mass velocities
-        wj = jnp.cumsum(a * dq[:, None], axis=0)  # (nv,3): angular velocity of the link after joint j
-        adot = jnp.cross(wj, a)  # joint axes turn with the link that carries them
-        strict = jnp.asarray(np.tril(np.ones((nv, nv)), -1), dt)  # k < j
-        pdot = jnp.einsum("jk,jkx,k->jx", strict, jnp.cross(a[None], p[:, None] - p[None]), dq)  # anchor velocities
-        acc_c = jnp.einsum("ij,ijx,j->ix", mk,
-                           jnp.cross(adot[None], c[:, None] - p[None]) + jnp.cross(a[None], vc[:, None] - pdot[None]),
-                           dq)
-        alpha = jnp.einsum("ij,jx,j->ix", mk, adot, dq)
-        f = ms[:, None] * acc_c
-        n = jnp.einsum("ikm,im->ik", I, alpha) + jnp.cross(w, jnp.einsum("ikm,im->ik", I, w))
-        Cdq = jnp.einsum("ijk,ik->j", Jv, f) + jnp.einsum("ijk,ik->j", Jw, n)
-        return D, Cdq + G
+        arr = lambda x: jnp.asarray(x, dt)
+        return (jnp.stack([jnp.stack([arr(e) for e in row]) for row in D]), jnp.stack([arr(e) for e in bias]))
 
     return dynamics

@@ -13,7 +13,7 @@ import numpy as np
 
 from drsmc_jax import signals
 from drsmc_jax.loop import Scenario, SensorConfig
-from drsmc_jax.plant import Arm, load_arm
+from drsmc_jax.plant import BACKENDS, FRICTION_MODES, Arm, load_arm, resolve_backend
 
 DEFAULT_CONFIG = pathlib.Path(__file__).resolve().parents[1] / "configs" / "default.toml"
 SCENARIO_KEYS = {"horizon_s", "form", "amp_deg", "freq", "t0", "dist_tq_frac", "dist_freq", "dist_t1",
@@ -293,6 +293,9 @@ def validate(cfg: dict) -> None:
             v = _get(cfg, f)
             if v is not None and not ok(v):
                 raise _bad(f, v, expected)
+    for f, choices in (("tune.backend", BACKENDS), ("arm.friction", FRICTION_MODES)):
+        if _get(cfg, f) not in choices:
+            raise _bad(f, _get(cfg, f), f"one of {list(choices)}")
     dt = float(cfg["arm"]["dt"])
     if cfg["tune"]["horizon_s"] < dt:
         raise _bad("tune.horizon_s", cfg["tune"]["horizon_s"], f"at least one control step ({dt} s)")
@@ -315,11 +318,15 @@ def validate(cfg: dict) -> None:
 def arm_from_config(cfg: dict, n_joints: int | None = None) -> Arm:
     a = cfg["arm"]
     try:
-        return load_arm(a["mjcf"] or None, dt=float(a["dt"]), n_substeps=int(a["n_substeps"]),
-                        fc1=a["fc1"], fc2=a["fc2"], friction=a["friction"], v_eps=float(a["v_eps"]),
-                        n_joints=n_joints)
+        arm = load_arm(a["mjcf"] or None, dt=float(a["dt"]), n_substeps=int(a["n_substeps"]),
+                       fc1=a["fc1"], fc2=a["fc2"], friction=a["friction"], v_eps=float(a["v_eps"]),
+                       n_joints=n_joints)
     except ValueError as exc:
         raise ConfigError(f"config [arm]: {exc}") from exc
+    try:
+        return resolve_backend(arm, cfg["tune"]["backend"])
+    except ValueError as exc:
+        raise ConfigError(f"config field 'tune.backend': {exc}") from exc
 
 
 def q0_from_config(cfg: dict, arm: Arm) -> np.ndarray:

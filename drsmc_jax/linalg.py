@@ -14,14 +14,15 @@ import jax.numpy as jnp
 
 def spd_solve(A, b):
     """x with A x = b for a symmetric positive definite (n, n) `A` and (n,) `b`
-    (n is static and small: the loops unroll at trace time)."""
-    n = A.shape[-1]
+    (n is static and small: the loops unroll at trace time). `A` and `b` may also be
+    nested lists of scalars (no stack and slice in between)."""
+    n = len(b)
     L = [[None] * n for _ in range(n)]
     for j in range(n):
-        s = A[j, j] - sum((L[j][k] * L[j][k] for k in range(j)), jnp.zeros_like(A[j, j]))
+        s = A[j][j] - sum((L[j][k] * L[j][k] for k in range(j)), jnp.zeros_like(A[j][j]))
         L[j][j] = jnp.sqrt(s)
         for i in range(j + 1, n):
-            s = A[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), jnp.zeros_like(A[i, j]))
+            s = A[i][j] - sum((L[i][k] * L[j][k] for k in range(j)), jnp.zeros_like(A[i][j]))
             L[i][j] = s / L[j][j]
     y = [None] * n
     for i in range(n):  # L y = b
@@ -30,6 +31,13 @@ def spd_solve(A, b):
     for i in reversed(range(n)):  # L^T x = y
         x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, n)), jnp.zeros_like(b[i]))) / L[i][i]
     return jnp.stack(x)
+
+
+def matvec(A, x):
+    """A @ x for an (n, n) `A` given as an array or nested lists of scalars, as sums of
+    products (a small dot is a kernel of its own; these fuse with their neighbours)."""
+    n = len(x)
+    return jnp.stack([sum((A[i][j] * x[j] for j in range(1, n)), A[i][0] * x[0]) for i in range(n)])
 
 
 def expm(A, theta: float = 0.5, order: int = 12, max_squarings: int = 24):

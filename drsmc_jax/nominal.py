@@ -22,18 +22,20 @@ class Nominal(NamedTuple):
     mass_matrix: object  # q -> D(q), (nj, nj)
     bias: object  # (q, dq) -> C0(q, dq) dq + G0(q), (nj,)
     dynamics: object  # (q, dq) -> (D, C0 dq + G0), one pass
+    lists: object  # the same with D (nested) and the bias as indexable per-entry scalars
 
 
 NOMINAL_METHODS = ("auto", "chain", "mjx")
 
 
-def make_nominal(arm: Arm, model=None, method: str = "mjx") -> Nominal:
+def make_nominal(arm: Arm, model=None, method: str = "auto") -> Nominal:
     """The nominal model of `arm`, or of `model` (a mujoco.MjModel, or an mjx.Model).
 
     method "chain": the serial-chain algorithms of `chain.py` (needs a C model);
-    "mjx": MJX's general tree algorithms (default); "auto": chain where the model
+    "mjx": MJX's general tree algorithms; "auto" (default): chain where the model
     is a serial hinge chain given as a C model, else MJX. Both give MuJoCo's qM
-    and qfrc_bias to round-off.
+    and qfrc_bias to round-off. `lists` is what the laws use: for the chain, D
+    and the bias as scalars with no stack in between (a straight-line step).
     """
     if method not in NOMINAL_METHODS:
         raise ValueError(f"nominal method must be one of {NOMINAL_METHODS}, got {method!r}")
@@ -42,7 +44,8 @@ def make_nominal(arm: Arm, model=None, method: str = "mjx") -> Nominal:
         raise ValueError("nominal method 'chain' needs a mujoco.MjModel, not an mjx.Model")
     if method == "chain" or (method == "auto" and c_model is not None and chain.supported(c_model) is None):
         dyn = chain.make_dynamics(c_model)
-        return Nominal(lambda q: dyn(q, jnp.zeros_like(q))[0], lambda q, dq: dyn(q, dq)[1], dyn)
+        return Nominal(lambda q: dyn(q, jnp.zeros_like(q))[0], lambda q, dq: dyn(q, dq)[1], dyn,
+                       chain.make_dynamics(c_model, stacked=False))
     if model is None:
         m = arm.mjx_model
     else:
@@ -69,7 +72,7 @@ def make_nominal(arm: Arm, model=None, method: str = "mjx") -> Nominal:
     def bias(q, dq):
         return dynamics(q, dq)[1]
 
-    return Nominal(mass_matrix, bias, dynamics)
+    return Nominal(mass_matrix, bias, dynamics, dynamics)
 
 
 def perturbed_model(arm: Arm, mass_scale=1.0, inertia_scale=1.0, payload: float = 0.0) -> mujoco.MjModel:

@@ -1,4 +1,5 @@
-"""The arm: MJCF loading, joint friction (Eq. 28) and the MJX plant step.
+"""The arm: MJCF loading, joint friction (Eq. 28) and the plant step (MJX, or the fused
+serial-chain step that equals it; `Arm.backend`).
 
 Torques reach the joints through `qfrc_applied`; the MJCF's motors only
 document the rated-torque limits. Viscous friction (f_c2) is MuJoCo joint
@@ -19,6 +20,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from drsmc_jax import chain, linalg
+
 DEFAULT_MJCF = pathlib.Path(__file__).parent / "assets" / "elfin5.xml"
 
 # Sec. 4.1: identified friction and rated torques of the 6-DOF arm.
@@ -26,6 +29,7 @@ PAPER_FC1 = (5.6665, 2.951, 2.7750, 2.9656, 1.4458, 1.5185)
 PAPER_FC2 = (10.4242, 13.1298, 9.6565, 3.5454, 2.4864, 2.0506)
 PAPER_RATED_TORQUE = (85.0, 85.0, 40.0, 40.0, 10.0, 10.0)
 FRICTION_MODES = ("smooth", "sign", "none")
+BACKENDS = ("mjx", "fused", "auto")
 
 
 class PlantState(NamedTuple):
@@ -50,6 +54,7 @@ class Arm:
     path: str
     fs: np.ndarray | None = None  # (nj,) Nm static friction above fc1 (Stribeck), None: off
     vs: float = 0.02  # Stribeck velocity [rad/s]
+    backend: str = "mjx"  # plant step: "mjx" (general) or "fused" (serial hinge chains only)
 
     @property
     def nj(self) -> int:
@@ -148,13 +153,69 @@ def _coulomb(arm: Arm, qvel):
     return fc1 * th, fc1 / arm.v_eps * (1.0 - th * th)
 
 
+def fused_supported(m: mujoco.MjModel) -> str | None:
+    """None if the fused plant step reproduces MuJoCo's Euler step for `m`, else why not."""
+    why = chain.supported(m)
+    if why:
+        return why
+    if np.any(m.dof_frictionloss) or np.any(m.jnt_stiffness) or m.neq or m.ntendon:
+        return "the model has friction loss, joint springs, equality constraints or tendons"
+    if np.any(m.body_gravcomp) or m.opt.integrator != mujoco.mjtIntegrator.mjINT_EULER:
+        return "the model uses gravity compensation or an integrator other than Euler"
+    if not m.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT):
+        return "contacts are enabled"
+    return None
+
+
+def resolve_backend(arm: Arm, backend: str) -> Arm:
+    """`arm` with its plant step chosen: "mjx", "fused" (ValueError where it does not
+    apply) or "auto" (fused where it applies)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    why = fused_supported(arm.mj_model)
+    if backend == "fused" and why:
+        raise ValueError(f"backend 'fused' does not apply to '{arm.path}': {why}; use 'mjx'")
+    chosen = "mjx" if backend == "mjx" or why else "fused"
+    return dataclasses.replace(arm, backend=chosen)
+
+
+def _fused_step(arm: Arm, state: PlantState, tau, mjx_model):
+    """MuJoCo's Euler step for a serial hinge chain, from `chain.py`'s dynamics: with B the
+    joint damping (viscous friction plus the implicit Coulomb slope),
+    (D + h B) qacc = tau - f - C0 dq - G0 - B dq, then dq += h qacc, q += h dq."""
+    dyn = chain.make_dynamics(arm.mj_model, stacked=False)
+    dt = state.qpos.dtype
+    h = arm.dt / arm.n_substeps
+    body, damping = None, jnp.asarray(arm.mj_model.dof_damping, dt)
+    if mjx_model is not None:
+        body = (mjx_model.body_mass, mjx_model.body_inertia, mjx_model.body_ipos)
+        damping = jnp.asarray(mjx_model.dof_damping, dt)
+
+    def substep(s: PlantState, _):
+        f, slope = _coulomb(arm, s.qvel)  # slope is 0 unless smooth
+        D, bias = dyn(s.qpos, s.qvel, body)
+        b = damping + slope
+        rhs = tau - f - damping * s.qvel
+        A = [[D[i][j] + h * b[i] if i == j else D[i][j] for j in range(len(D))] for i in range(len(D))]
+        qacc = linalg.spd_solve(A, [rhs[i] - bias[i] for i in range(len(D))])
+        qvel = s.qvel + h * qacc
+        return PlantState(s.qpos + h * qvel, qvel), None
+
+    if arm.n_substeps == 1:
+        return substep(state, None)[0]
+    return jax.lax.scan(substep, state, None, length=arm.n_substeps)[0]
+
+
 def physics_step(arm: Arm, state: PlantState, tau, mjx_model: mjx.Model | None = None) -> PlantState:
     """Advance one control period with torque `tau` (nj,) held over the substeps.
 
     `tau` is everything applied at the joints except friction (motor torque
     plus external disturbance). `mjx_model` overrides the arm's model (e.g. a
-    perturbed plant).
+    perturbed plant; the fused step reads its body masses, inertias, centres
+    and damping).
     """
+    if arm.backend == "fused":
+        return _fused_step(arm, state, tau, mjx_model)
     m = arm.mjx_model if mjx_model is None else mjx_model
     template = mjx.make_data(m)
     damping = m.dof_damping

@@ -37,6 +37,7 @@ from mujoco import rollout as mj_rollout
 from drsmc_jax import config as cfglib
 from drsmc_jax import controllers, signals
 from drsmc_jax.loop import Scenario, make_rollout
+from drsmc_jax.plant import resolve_backend
 from train.common import base_parser
 
 
@@ -260,11 +261,22 @@ def main(argv=None):
                    "same cost)")
     p.add_argument("--unroll", default="1", help="comma list of lax.scan unroll factors for the closed-loop "
                    "table (the first also for --ga)")
+    p.add_argument("--backends", default="mjx,fused",
+                   help="comma list of plant steps measured side by side (mjx, fused; 'fused' is skipped where "
+                   "the model is outside it)")
     p.add_argument("--grad", action="store_true",
                    help="time forward vs jax.value_and_grad of the smooth law loss at each --batches, --horizon")
     args = p.parse_args(argv)
     cfg = cfglib.load_config(args.config, args.set)
     arm = cfglib.arm_from_config(cfg)
+    arms = {}
+    for b in args.backends.split(","):
+        try:
+            arms[b] = resolve_backend(arm, b)
+        except ValueError as exc:
+            print(f"skipping backend {b!r}: {exc}")
+    if not arms:
+        raise SystemExit("error: no backend to measure (--backends)")
     q0 = jnp.asarray(cfglib.q0_from_config(cfg, arm), jnp.zeros(0).dtype)
     sensor = cfglib.sensor_from_config(cfg)
     names = controllers.names() if args.controller == "all" else args.controller.split(",")
@@ -283,7 +295,7 @@ def main(argv=None):
     results["mujoco_c"] = {"single_thread": c1, "all_cores": call, "threads": ncores}
     print(f"MuJoCo C plant-only (mujoco.rollout): 1 thread {c1:,.0f} steps/s; {ncores} threads {call:,.0f} steps/s")
     if not args.skip_loop:
-        print(f"{'controller':<10}{'batch':>8}{'unroll':>7}{'steps/s':>16}{'vs C 1-thread':>15}{'vs C all':>10}"
+        print(f"{'controller':<10}{'backend':>8}{'batch':>8}{'unroll':>7}{'steps/s':>16}{'vs C 1-thread':>15}{'vs C all':>10}"
               f"{'compile [s]':>13}{'diverged':>10}{'us/step':>9}{'kernels/step':>14}{'temp [MiB]':>12}")
     acts = {}
     for a in args.actuator.split(","):
@@ -300,20 +312,21 @@ def main(argv=None):
             acts[a] = an.mlp_actuator(net, arm.rated_torque)
         else:
             raise SystemExit(f"error: unknown actuator {a!r} (ideal, mlp)")
-    for name in ([] if args.skip_loop else names):
-        ctrl = controllers.make(name, arm)
-        params = cfglib.default_gains(cfg, ctrl, arm.nj, arm)
+    for name, (be, arm_b) in ((n, x) for n in ([] if args.skip_loop else names) for x in arms.items()):
+        ctrl = controllers.make(name, arm_b)
+        params = cfglib.default_gains(cfg, ctrl, arm_b.nj, arm_b)
         for aname, act in acts.items():
             label = name if aname == "ideal" else f"{name}+{aname}"
             for b in batches:
                 for u in unrolls:
                     det: dict = {}
-                    sps, comp, ndiv = bench_closed_loop(arm, ctrl, params, q0, b, args.horizon, sensor,
+                    sps, comp, ndiv = bench_closed_loop(arm_b, ctrl, params, q0, b, args.horizon, sensor,
                                                         actuator=act, unroll=u, detail=det)
-                    results["closed_loop"].append({"controller": name, "actuator": aname, "batch": b, "unroll": u,
-                                                   "steps_per_s": sps, "compile_s": comp, "diverged": ndiv, **det})
+                    results["closed_loop"].append({"controller": name, "backend": be, "actuator": aname, "batch": b,
+                                                   "unroll": u, "steps_per_s": sps, "compile_s": comp,
+                                                   "diverged": ndiv, **det})
                     k = det.get("kernels_per_step")
-                    print(f"{label:<10}{b:>8}{u:>7}{sps:>16,.0f}{sps / c1:>14.2f}x{sps / call:>9.2f}x{comp:>13.1f}"
+                    print(f"{label:<10}{be:>8}{b:>8}{u:>7}{sps:>16,.0f}{sps / c1:>14.2f}x{sps / call:>9.2f}x{comp:>13.1f}"
                           f"{ndiv:>10}{b / sps * 1e6:>9.1f}{'' if k is None else f'{k:.0f}':>14}"
                           f"{_mb(det.get('temp_bytes')):>12.1f}", flush=True)
     if args.ga:
@@ -321,17 +334,17 @@ def main(argv=None):
         T = int(round(float(t["horizon_s"]) / arm.dt))
         print(f"GA at population {t['population']}, {t['n_scenarios']} scenarios/candidate, {T}-step rollouts, "
               f"{t['generations']} generations:")
-        print(f"{'controller':<10}{'stage':>6}{'s/generation':>14}{'candidate-evals/s':>19}{'steps/s':>14}{'compile [s]':>13}")
+        print(f"{'controller':<10}{'backend':>8}{'stage':>6}{'s/generation':>14}{'candidate-evals/s':>19}{'steps/s':>14}{'compile [s]':>13}")
         results["ga"] = {}
-        for name in names:
-            r = bench_ga(arm, cfg, name, unroll=unrolls[0])
-            results["ga"][name] = r
+        for name, (be, arm_b) in ((n, x) for n in names for x in arms.items()):
+            r = bench_ga(arm_b, cfg, name, unroll=unrolls[0])
+            results["ga"][f"{name}/{be}"] = r
             for tag in ("eso", "law"):
                 if tag in r:
                     v = r[tag]
-                    print(f"{name:<10}{tag:>6}{v['seconds_per_generation']:>14.3f}{v['candidate_evals_per_s']:>19,.0f}"
+                    print(f"{name:<10}{be:>8}{tag:>6}{v['seconds_per_generation']:>14.3f}{v['candidate_evals_per_s']:>19,.0f}"
                           f"{v['candidate_evals_per_s'] * T:>14,.0f}{v['compile_s']:>13.1f}", flush=True)
-            print(f"{name:<10} estimated pipeline time (ESO + law + fine-tune, {t['generations']} generations): "
+            print(f"{name:<10}{be:>8} estimated pipeline time (ESO + law + fine-tune, {t['generations']} generations): "
                   f"{r['pipeline_estimate_s']:.0f} s")
     if args.grad:
         print(f"gradient through the rollout ({args.horizon} steps, jax.checkpoint on the scan body), "
@@ -341,7 +354,7 @@ def main(argv=None):
         results["grad"] = []
         for name in names:
             for b in batches:
-                r = bench_grad(arm, cfg, name, b, args.horizon)
+                r = bench_grad(arms[next(iter(arms))], cfg, name, b, args.horizon)
                 results["grad"].append(r)
                 for tag in ("forward", "grad"):
                     v = r[tag]

@@ -27,7 +27,7 @@ from drsmc_jax import td as td_lib
 from drsmc_jax.controllers.base import Controller, Obs, register
 from drsmc_jax.controllers.common import (SWITCH_MODES, check_positive, diff_filter, friction_feedforward,
                                          law_reference, switch, td_params)
-from drsmc_jax.linalg import spd_solve
+from drsmc_jax.linalg import matvec, spd_solve
 from drsmc_jax.nominal import make_nominal
 
 
@@ -95,7 +95,7 @@ def _law_setup(arm, switch_mode: str, nominal_model, nominal_method: str):
 
 @register("smc")
 def make_smc(arm, *, td_eps: float = 0.0, switch_mode: str = "sign", nominal_model=None,
-             nominal_method: str = "mjx") -> Controller:
+             nominal_method: str = "auto") -> Controller:
     dt, u_max, nom, fc1, fc2 = _law_setup(arm, switch_mode, nominal_model, nominal_method)
 
     def init(p: SMCParams, q0):
@@ -108,9 +108,10 @@ def make_smc(arm, *, td_eps: float = 0.0, switch_mode: str = "sign", nominal_mod
         dq = diff_filter(obs.q, s.y_prev, s.dq, s.started, p.tf, dt)
         e1, e2 = r1 - obs.q, r2 - dq
         sv, _, v = _reach(p.c1, p.xi, p.k, p.phi, e1, e2, switch_mode)
-        D, h = nom.dynamics(obs.q, dq)
+        D, h = nom.lists(obs.q, dq)
+        h = jnp.stack([h[i] for i in range(len(h))])
         tau_fw = friction_feedforward(p.kf, fc1, fc2, r2)
-        u = jnp.clip(D @ (v + r3) + h + tau_fw, -u_max, u_max)
+        u = jnp.clip(matvec(D, v + r3) + h + tau_fw, -u_max, u_max)
         aux = {"s": sv, "dq": dq, "q1": td.q1, "q2": td.q2, "q3": td.q3, "ref": r1, "dref": r2,
                "tau_fw": tau_fw}
         return u, SMCState(td, obs.q, dq, jnp.asarray(True)), aux
@@ -125,7 +126,7 @@ def make_smc(arm, *, td_eps: float = 0.0, switch_mode: str = "sign", nominal_mod
 
 @register("drsmc")
 def make_drsmc(arm, *, td_eps: float = 0.0, switch_mode: str = "sign", nominal_model=None,
-               nominal_method: str = "mjx") -> Controller:
+               nominal_method: str = "auto") -> Controller:
     dt, u_max, nom, fc1, fc2 = _law_setup(arm, switch_mode, nominal_model, nominal_method)
 
     def init(p: DRSMCParams, q0):
@@ -143,9 +144,10 @@ def make_drsmc(arm, *, td_eps: float = 0.0, switch_mode: str = "sign", nominal_m
         zeta1 = jnp.exp(-obs.t / p.tau_z1)
         zeta23 = jnp.where(obs.t < p.t0, 1.0, 0.0)
         bound = (zeta1 * p.sigma3 + zeta23 * p.f_u) * sw - zeta23 * p.f_l
-        D, h = nom.dynamics(obs.q, z2)
+        D, h = nom.lists(obs.q, z2)
+        h = jnp.stack([h[i] for i in range(len(h))])
         tau_fw = friction_feedforward(p.kf, fc1, fc2, r2)
-        u = jnp.clip(D @ (v + r3 - z3 + bound) + h + tau_fw, -u_max, u_max)
+        u = jnp.clip(matvec(D, v + r3 - z3 + bound) + h + tau_fw, -u_max, u_max)
         b0u = spd_solve(D, u - h - tau_fw)  # D is SPD: unrolled Cholesky, no LAPACK call per step
         aux = {"z1": z[:, 0], "z2": z2, "z3": z3, "s": sv, "b0u": b0u,
                "q1": td.q1, "q2": td.q2, "q3": td.q3, "ref": r1, "dref": r2, "tau_fw": tau_fw}
