@@ -15,7 +15,36 @@ from drsmc_jax import signals
 from drsmc_jax.loop import Scenario, SensorConfig
 from drsmc_jax.plant import BACKENDS, FRICTION_MODES, Arm, load_arm, resolve_backend
 
-DEFAULT_CONFIG = pathlib.Path(__file__).resolve().parents[1] / "configs" / "default.toml"
+def _config_dir() -> pathlib.Path:
+    """configs/ of a checkout (editable install), else the copy the wheel ships as
+    the package drsmc_jax.configs (pyproject.toml maps it)."""
+    repo = pathlib.Path(__file__).resolve().parents[1] / "configs"
+    if (repo / "default.toml").is_file():
+        return repo
+    import importlib.util
+    spec = importlib.util.find_spec("drsmc_jax.configs")
+    if spec is not None and spec.submodule_search_locations:
+        return pathlib.Path(list(spec.submodule_search_locations)[0])
+    return repo
+
+
+CONFIG_DIR = _config_dir()
+DEFAULT_CONFIG = CONFIG_DIR / "default.toml"
+
+
+def builtin_configs() -> list[str]:
+    """Names accepted by --config besides a path: the shipped configs/*.toml."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
+
+
+def resolve_config_path(path) -> pathlib.Path:
+    """A config path as given, or a shipped config by name ('paper' -> configs/paper.toml)."""
+    p = pathlib.Path(path)
+    if p.is_file():
+        return p
+    if p.parent == pathlib.Path(".") and (CONFIG_DIR / f"{p.stem}.toml").is_file() and p.suffix in ("", ".toml"):
+        return CONFIG_DIR / f"{p.stem}.toml"
+    raise ConfigError(f"config file not found: '{p}' (or give a shipped one by name: {', '.join(builtin_configs())})")
 SCENARIO_KEYS = {"horizon_s", "form", "amp_deg", "freq", "t0", "dist_tq_frac", "dist_freq", "dist_t1",
                  "dist_const", "phase", "offset_deg", "ref_ff", "metric_cycle_s"}
 
@@ -56,9 +85,7 @@ def load_config(path=None, overrides=()) -> dict:
     """Defaults <- file <- overrides ('section.key=value', TOML values)."""
     cfg = _defaults()
     if path is not None:
-        p = pathlib.Path(path)
-        if not p.is_file():
-            raise ConfigError(f"config file not found: '{p}'")
+        p = resolve_config_path(path)
         try:
             user = tomllib.loads(p.read_text())
         except tomllib.TOMLDecodeError as exc:
