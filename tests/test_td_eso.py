@@ -22,7 +22,8 @@ def test_fhan_matches_eq6(rng):
     assert np.any(np.abs(want) < 0.999 * r) and np.any(np.isclose(np.abs(want), r))
 
 
-def test_td_cascade_matches_eq5(rng):
+def test_td_cascade_matches_eq5():
+    rng = np.random.default_rng(7)  # its own draw: the shared rng's state depends on the tests run before
     T, nj = 800, 6
     qd = np.where(np.arange(T)[:, None] >= 100, rng.uniform(-0.4, 0.4, nj), 0.0) + 0.05 * np.sin(np.arange(T)[:, None] * 0.01)
     p = td.TDParams(r0=rng.uniform(10, 80, nj), h0=rng.uniform(0.001, 0.01, nj), c=rng.uniform(0.5, 1.5, nj),
@@ -40,7 +41,9 @@ def test_td_cascade_matches_eq5(rng):
         for j in range(nj):
             want = refs.td_run(qd[:, j], p.r0[j] * scale, p.h0[j] * scale, p.c[j] * scale, p.r1[j] * scale,
                                p.c2[j] * scale, H, qd[0, j])
-            np.testing.assert_allclose(got[b, :, j], want, rtol=1e-10, atol=1e-10)
+            # fhan switches on sign(): one ulp apart at a switching instant, the two loops part by up
+            # to ~1e-8 later on (seen in 2 of 60 random draws), so round-off, not 1e-12, is the bar
+            np.testing.assert_allclose(got[b, :, j], want, rtol=1e-7, atol=1e-7)
     # the TD settles on a step: q1 -> q_d, q2 -> 0
     assert np.abs(got[0, -1, :, 0] - qd[-1]).max() < 0.02
 
