@@ -99,7 +99,62 @@ def format_joint_table(m: dict, joint_names, convention: str = "raw") -> str:
     return "\n".join(rows)
 
 
-def plot_trace(path, trace, dt: float, joint_names, title: str = "") -> None:
+# one colour and line style per controller, the same in every figure (DRSMC drawn last)
+STYLE = {"pid": ("tab:blue", "-"), "ladrc": ("tab:green", "-."), "smc": ("tab:purple", ":"),
+         "drsmc": ("tab:red", "-")}
+ORDER = ("pid", "smc", "ladrc", "drsmc")
+
+
+def _style(name: str, k: int):
+    return STYLE.get(name, (f"C{k % 10}", "--"))
+
+
+def _marks(axes, j, t, *, rated=None, band=None, onset=None, q_final=None):
+    """Torque limits, the 2 % settling band (around the step's target and around zero
+    error) and the disturbance onset on joint j's three panels."""
+    ang, err, tq = axes[0, j], axes[1, j], axes[2, j]
+    if rated is not None:
+        for sgn in (1, -1):
+            tq.axhline(sgn * rated[j], color="0.35", ls=(0, (4, 2)), lw=0.8,
+                       label="rated torque" if sgn > 0 else None)
+        tq.set_ylim(-1.15 * rated[j], 1.15 * rated[j])
+    if band is not None:
+        err.axhspan(-band[j], band[j], color="0.85", lw=0, label="2 % band", zorder=0)
+        err.set_ylim(-6 * band[j], 6 * band[j])  # zoomed: the step itself runs off this panel
+        if q_final is not None:
+            ang.axhspan(q_final[j] - band[j], q_final[j] + band[j], color="0.85", lw=0, zorder=0)
+    if onset is not None:
+        for ax in (ang, err, tq):
+            ax.axvline(onset, color="0.2", ls="-.", lw=0.9, label="disturbance on" if ax is ang else None)
+
+
+def _finish(fig, axes, path, title, joint_names, legend_from):
+    for j, name in enumerate(joint_names):
+        axes[0, j].set_title(name, fontsize=9)
+        axes[-1, j].set_xlabel("time [s]")
+    axes[0, 0].set_ylabel("angle [deg]")
+    axes[1, 0].set_ylabel("tracking error [deg]")
+    axes[2, 0].set_ylabel("motor torque [Nm]")
+    h, lab = [], []
+    for ax in legend_from:  # one legend for all panels, above them
+        for hh, ll in zip(*ax.get_legend_handles_labels()):
+            if ll not in lab:
+                h.append(hh)
+                lab.append(ll)
+    fig.legend(h, lab, loc="upper center", bbox_to_anchor=(0.5, 0.975), ncol=min(len(lab), 8), fontsize=8,
+               frameon=False)
+    fig.suptitle(title, x=0.01, y=0.995, ha="left", va="top", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
+    fig.savefig(path, dpi=110)
+    return lab
+
+
+def plot_trace(path, trace, dt: float, joint_names, title: str = "", *, rated=None, band=None, onset=None,
+               name: str = "") -> list:
+    """Angles (with the law's own reference), the raw tracking error and the motor
+    torque per joint. `rated` (nj,) Nm marks the torque limits; `band` (nj,) deg
+    the 2 % settling band of a step; `onset` [s] the disturbance's start. Returns the
+    legend's labels."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -108,24 +163,24 @@ def plot_trace(path, trace, dt: float, joint_names, title: str = "") -> None:
     tau = np.asarray(trace.tau)
     t = np.arange(q.shape[0]) * dt
     nj = q.shape[1]
-    fig, axes = plt.subplots(2, nj, figsize=(3.2 * nj, 6), sharex=True)
+    color, _ = _style(name, 0)
+    fig, axes = plt.subplots(3, nj, figsize=(3.2 * nj, 8), sharex=True, squeeze=False)
     ql = np.rad2deg(np.asarray(trace.q_law)) if getattr(trace, "q_law", None) is not None else None
     for j in range(nj):
         axes[0, j].plot(t, qr[:, j], "k--", lw=1, label="reference q_d")
-        axes[0, j].plot(t, q[:, j], lw=1.2, label="joint")
-        if ql is not None and not np.allclose(ql, qr):  # on top: e1 is this minus the measured joint
-            axes[0, j].plot(t, ql[:, j], "--", color="tab:orange", lw=1.0, label="law's reference (TD output)")
-        axes[0, j].set_title(joint_names[j], fontsize=9)
-        axes[1, j].plot(t, tau[:, j], lw=0.8)
-        axes[1, j].set_xlabel("time [s]")
-    axes[0, 0].set_ylabel("angle [deg]")
-    axes[1, 0].set_ylabel("torque [Nm]")
-    h, lab = axes[0, 0].get_legend_handles_labels()  # one legend for all panels, outside the axes
-    fig.legend(h, lab, loc="upper right", ncol=len(lab), fontsize=8, frameon=False)
-    fig.suptitle(title, x=0.02, ha="left")
-    fig.tight_layout(rect=(0, 0, 1, 0.95))
-    fig.savefig(path, dpi=110)
+        axes[0, j].plot(t, q[:, j], color=color, lw=1.2, label="joint q")
+        if ql is not None and not np.allclose(ql, qr):  # e1 (Eq. 15) is this minus the measured joint
+            axes[0, j].plot(t, ql[:, j], ":", color="tab:orange", lw=1.2, label="law's reference (TD output)")
+        axes[1, j].axhline(0, color="k", lw=0.5)
+        axes[1, j].plot(t, qr[:, j] - q[:, j], color=color, lw=1.0, label="raw error q_d - q")
+        if ql is not None and getattr(trace, "q_meas", None) is not None:
+            e1 = ql[:, j] - np.rad2deg(np.asarray(trace.q_meas)[:, j])
+            axes[1, j].plot(t, e1, ":", color="tab:orange", lw=1.0, label="paper e1 = law's ref - q_meas")
+        axes[2, j].plot(t, tau[:, j], color=color, lw=0.8, label="motor torque")
+        _marks(axes, j, t, rated=rated, band=band, onset=onset, q_final=None if band is None else qr[-1])
+    labels = _finish(fig, axes, path, title, joint_names, axes[:, 0])
     plt.close(fig)
+    return labels
 
 
 TABLE1 = (("rise_time", "t_r [s]"), ("settling_time", "t_s [s]"), ("overshoot", "overshoot [%]"),
@@ -151,28 +206,31 @@ def format_compare_table(per_ctrl: dict, convention: str = "raw") -> str:
     return "\n".join(lines)
 
 
-def plot_compare(path, traces: dict, dt: float, joint_names, title: str = "") -> None:
-    """Fig. 6/7 style: each joint's angle under every controller, and their torques."""
+def plot_compare(path, traces: dict, dt: float, joint_names, title: str = "", *, rated=None, band=None,
+                 onset=None) -> list:
+    """Fig. 6/7 style: each joint's angle, raw error and torque under every controller,
+    with the marks of `plot_trace`."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    names = list(traces)
+    names = sorted(traces, key=lambda n: ORDER.index(n) if n in ORDER else len(ORDER))
     nj = len(joint_names)
-    fig, axes = plt.subplots(2, nj, figsize=(3.2 * nj, 6), sharex=True)
+    fig, axes = plt.subplots(3, nj, figsize=(3.2 * nj, 8), sharex=True, squeeze=False)
     first = traces[names[0]]
-    t = np.arange(np.asarray(first.q).shape[0]) * dt
+    qr = np.rad2deg(np.asarray(first.q_ref))
+    t = np.arange(qr.shape[0]) * dt
     for j in range(nj):
-        axes[0, j].plot(t, np.rad2deg(np.asarray(first.q_ref)[:, j]), "k--", lw=1, label="reference")
-        for n in names:
-            axes[0, j].plot(t, np.rad2deg(np.asarray(traces[n].q)[:, j]), lw=1.1, label=n.upper())
-            axes[1, j].plot(t, np.asarray(traces[n].tau)[:, j], lw=0.8)
-        axes[0, j].set_title(joint_names[j], fontsize=9)
-        axes[1, j].set_xlabel("time [s]")
-    axes[0, 0].set_ylabel("angle [deg]")
-    axes[1, 0].set_ylabel("torque [Nm]")
-    h, lab = axes[0, 0].get_legend_handles_labels()  # one legend for all panels, outside the axes
-    fig.legend(h, lab, loc="upper right", ncol=len(lab), fontsize=8, frameon=False)
-    fig.suptitle(title, x=0.02, ha="left")
-    fig.tight_layout(rect=(0, 0, 1, 0.95))
-    fig.savefig(path, dpi=110)
+        axes[0, j].plot(t, qr[:, j], "k--", lw=1, label="reference q_d")
+        axes[1, j].axhline(0, color="k", lw=0.5)
+        for k, n in enumerate(names):
+            color, ls = _style(n, k)
+            q = np.rad2deg(np.asarray(traces[n].q)[:, j])
+            lw = 1.6 if n == "drsmc" else 1.1
+            axes[0, j].plot(t, q, color=color, ls=ls, lw=lw, label=n.upper())
+            axes[1, j].plot(t, qr[:, j] - q, color=color, ls=ls, lw=lw)
+            # torques: chattering laws drawn thin and translucent so the others stay visible
+            axes[2, j].plot(t, np.asarray(traces[n].tau)[:, j], color=color, lw=0.7, alpha=0.75)
+        _marks(axes, j, t, rated=rated, band=band, onset=onset, q_final=None if band is None else qr[-1])
+    labels = _finish(fig, axes, path, title, joint_names, axes[:, 0])
     plt.close(fig)
+    return labels

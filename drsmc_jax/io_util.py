@@ -170,6 +170,8 @@ def strict_json(obj: Any, reasons: dict | None = None) -> Any:
     def conv_dict(d):
         out = {}
         for k, v in d.items():
+            if isinstance(k, (bool, int, np.integer)) and not isinstance(k, str):
+                k = json.dumps(_plain(k))  # as json.dumps writes such keys
             if not isinstance(k, str):
                 raise TypeError(f"strict_json: object key {k!r} is not a string")
             out[k], why = conv(v)
@@ -181,6 +183,37 @@ def strict_json(obj: Any, reasons: dict | None = None) -> Any:
         return out
 
     return conv(obj)[0]
+
+
+def restore_nonfinite(obj: Any, reasons: dict | None = None) -> Any:
+    """The inverse of strict_json for reading back: null entries that a "<key>_reason"
+    sibling explains become inf / -inf / nan again, and the reason keys go."""
+    back = {"infinite": math.inf, "negative infinite": -math.inf, "not a number": math.nan, "never": math.inf,
+            "undefined": math.nan}
+    for kind, text in (reasons or {}).items():
+        back[text] = {"inf": math.inf, "-inf": -math.inf, "nan": math.nan}[kind]
+
+    def fill(v, why):
+        if isinstance(why, list) and isinstance(v, list):
+            return [fill(x, w) for x, w in zip(v, why)]
+        if v is None and isinstance(why, str) and why in back:
+            return back[why]
+        return v
+
+    def walk(v):
+        if isinstance(v, list):
+            return [walk(x) for x in v]
+        if not isinstance(v, dict):
+            return v
+        out = {}
+        for k, x in v.items():
+            if k.endswith(REASON_SUFFIX) and k[: -len(REASON_SUFFIX)] in v:
+                continue
+            rk = k + REASON_SUFFIX
+            out[k] = fill(walk(x), v[rk]) if rk in v else walk(x)
+        return out
+
+    return walk(obj)
 
 
 def dumps_strict(obj: Any, *, reasons: dict | None = None, **kw) -> str:

@@ -30,7 +30,7 @@ import optax
 
 from drsmc_jax import controllers, eso as eso_lib, ga, objectives, signals
 from drsmc_jax.config import ConfigError, q0_from_config, sensor_from_config
-from drsmc_jax.io_util import save_npz_atomic
+from drsmc_jax.io_util import clear_stale_temps, save_npz_atomic
 from drsmc_jax.loop import Scenario, make_rollout
 from drsmc_jax.linalg import spd_solve
 from drsmc_jax.nominal import make_nominal
@@ -409,6 +409,8 @@ def run_ga(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pat
     start, history, hall = 0, [], []
     genes = ga.init_population(jax.random.fold_in(base_key, INIT_KEY), c.population, nj, d, seeds)
     if resume:
+        if ckpt is not None:
+            clear_stale_temps(ckpt)  # a write killed mid-way (SIGKILL) left one behind
         if ckpt is None or not ckpt.is_file():
             raise FileNotFoundError(f"--resume: no checkpoint at '{ckpt}'")
         z = np.load(ckpt)
@@ -426,7 +428,7 @@ def run_ga(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pat
             bar = tqdm(total=c.generations, initial=start, desc=f"GA {stage.name}", unit="gen", dynamic_ncols=True)
         except ImportError:  # pragma: no cover
             bar = None
-    fit = None
+    fit, val_best = None, None
     t_eval, n_eval = 0.0, 0
     t0 = time.perf_counter()
     g = start
@@ -446,7 +448,14 @@ def run_ga(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pat
             if sharding is not None:
                 genes = jax.device_put(genes, sharding)
         if bar is not None:
-            bar.set_postfix_str(f"best J mean {np.mean(best):.4g} (per joint {np.array2string(best, precision=3)})")
+            # The training draw changes every generation, so its best jumps; the bar shows the
+            # generation's best set on the fixed validation scenarios and the running best there.
+            jv = np.asarray(stage.evaluate(assemble(stage.base, stage.space,
+                                                    stage.space.decode(jnp.asarray(hall[-1])[None]))))[0]
+            val_best = jv if val_best is None else np.minimum(val_best, jv)
+            bar.set_postfix_str(f"validation {stage.name} J: this gen {_mean_or_inf(jv):.4g}, "
+                                f"best so far {_mean_or_inf(val_best):.4g} (per joint "
+                                f"{np.array2string(val_best, precision=3)})")
             bar.update(1)
         done = g + 1
         if ckpt is not None and (done % settings.checkpoint_every == 0 or done == c.generations):
@@ -460,6 +469,11 @@ def run_ga(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pat
         fit = jnp.asarray(np.load(ckpt)["last_fitness"])
     return GAResult(np.asarray(genes), np.asarray(fit), np.asarray(history), np.asarray(hall), len(history),
                     time.perf_counter() - t0, n_eval / t_eval if t_eval > 0 else float("nan"))
+
+
+def _mean_or_inf(J) -> float:
+    J = np.asarray(J, float)
+    return float(np.mean(J)) if np.all(np.isfinite(J)) else float("inf")
 
 
 def log_score(J) -> np.ndarray:

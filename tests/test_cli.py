@@ -17,10 +17,13 @@ def test_simulate_default_writes_plot_and_metrics(tmp_path, capsys):
     i_paper, i_raw = out.index("errors: paper convention (e1 = law's reference - measured angle, Eq. 15)"), \
         out.index("errors: raw (q_d - true q)")
     assert i_paper < i_raw
-    assert (tmp_path / "pid_square.png").stat().st_size > 10_000
-    text = (tmp_path / "pid_square.json").read_text()
+    assert (tmp_path / "pid_square_default.png").stat().st_size > 10_000
+    text = (tmp_path / "pid_square_default.json").read_text()
     js = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict JSON constant {c}"))
-    assert set(js) == {"paper", "raw", "units", "conventions"} and js["units"]["rise_time"] == "s"
+    assert set(js) == {"paper", "raw", "units", "conventions", "provenance"} and js["units"]["rise_time"] == "s"
+    prov = js["provenance"]
+    assert prov["controller"] == "pid" and prov["gains"] == "config [gains.pid]" and prov["scenario"] == "square"
+    assert prov["joint_names"][5] == "elfin_joint6" and prov["plant_backend"] in ("mjx", "fused")
     assert js["units"]["ess"] == "deg" and "chattering" in js["units"]
     for conv in ("paper", "raw"):
         assert len(js[conv]["rise_time"]) == 6 and not m[conv]["diverged"]
@@ -73,7 +76,7 @@ def test_compare_all_four_track_the_square_wave(tmp_path, capsys):
             assert not m["diverged"], name
             assert np.all(np.isfinite(m["rise_time"])), name  # every joint reached 90% of the step
         assert np.mean(per[conv]["drsmc"]["ess"]) < np.mean(per[conv]["pid"]["ess"])
-    assert (tmp_path / "compare_square.png").is_file()
-    js = json.loads((tmp_path / "compare_square.json").read_text())
+    assert (tmp_path / "compare_square_default.png").is_file()
+    js = json.loads((tmp_path / "compare_square_default.json").read_text())
     assert set(js["paper"]) == set(js["raw"]) == {"pid", "ladrc", "smc", "drsmc"}
     assert js["units"]["settling_time"] == "s"

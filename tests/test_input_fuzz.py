@@ -361,3 +361,13 @@ def test_gains_objective_inf_is_written_as_null_with_reason(tmp_path, arm, pid, 
     doc = io_util.loads_strict(p.read_text())
     assert doc["objective"]["per_joint"][1] is None and doc["objective"]["per_joint_reason"][1] == "infeasible"
     load_gains(p, pid, arm)
+
+
+def test_strict_json_round_trip_restores_non_finite_values():
+    from drsmc_jax import io_util
+    obj = {"t_s": [0.1, float("inf"), 0.3], "best": float("nan"), 7: {"x": -float("inf"), "y": 2}}
+    text = io_util.dumps_strict(obj)
+    assert "Infinity" not in text and "NaN" not in text
+    back = io_util.restore_nonfinite(json.loads(text))
+    assert back["t_s"][:1] == [0.1] and back["t_s"][1] == float("inf") and np.isnan(back["best"])
+    assert back["7"] == {"x": -float("inf"), "y": 2} and set(back) == {"t_s", "best", "7"}

@@ -38,7 +38,10 @@ def test_reproduce_writes_the_folder_and_its_report_comes_from_the_run(tmp_path,
             np.testing.assert_allclose(res["table1"][conv]["sim_per_joint"]["drsmc"][k],
                                        evaluate.display_value(k, m[conv][k]), rtol=1e-7, atol=1e-12,
                                        err_msg=f"{conv} {k}")
-    js = json.loads((tmp_path / "metrics.json").read_text())
+    from drsmc_jax import io_util
+    text = (tmp_path / "metrics.json").read_text()
+    js = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict JSON constant {c} in metrics.json"))
+    js = io_util.restore_nonfinite(js)  # null + "<key>_reason" back to inf, as train.report reads it
     rep = (tmp_path / "report.md").read_text()
     assert set(js["conventions"]) == set(CONVS)
     for conv in CONVS:

@@ -128,7 +128,11 @@ def test_tune_eso_small_budget_beats_defaults_and_resumes(tmp_path, capsys):
     args = ["--controller", "ladrc", "--out", str(tmp_path / "b"), "--no-progress"] + sum([["--set", s] for s in ESO_BUDGET], [])
     part = tune_eso.main(args, stop_after=3)
     assert part["stopped"] and (tmp_path / "b" / "ladrc_eso.ckpt.npz").is_file()
+    from drsmc_jax import io_util
+    orphan = tmp_path / "b" / f"ladrc_eso.ckpt.npz.{io_util._host()}.{2 ** 22 + 4321}.x1.tmp.npz"
+    orphan.write_bytes(b"half a checkpoint")  # its writer was killed mid-write
     res = tune_eso.main(args + ["--resume"])
+    assert not orphan.exists()
     a = json.loads((tmp_path / "a" / "ladrc_eso.json").read_text())["params"]
     b = json.loads((tmp_path / "b" / "ladrc_eso.json").read_text())["params"]
     for k in a:

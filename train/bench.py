@@ -20,25 +20,53 @@ summed over a population of batch / n_scenarios candidates) beside its forward.
 """
 from __future__ import annotations
 
-import dataclasses
-import json
-import os
-import platform
-import re
-import time
+from train import common
 
-import drsmc_jax  # noqa: F401  (sets the CPU XLA flag before JAX starts)
-import jax
-import jax.numpy as jnp
-import mujoco
-import numpy as np
-from mujoco import rollout as mj_rollout
 
-from drsmc_jax import config as cfglib
-from drsmc_jax import controllers, signals
-from drsmc_jax.loop import Scenario, make_rollout
-from drsmc_jax.plant import resolve_backend
-from train.common import base_parser
+def build_parser():
+    p = common.base_parser(__doc__, prog="python -m train.bench")
+    p.add_argument("--batches", default="64,256,1024,4096", help="comma list of batch sizes (rollouts side by side)")
+    p.add_argument("--horizon", type=int, default=1000, help="control steps per rollout")
+    p.add_argument("--controller", default="pid", help="comma list of registered controllers, or 'all'")
+    p.add_argument("--c-batch", type=int, default=256, help="rollouts for the MuJoCo C figures")
+    p.add_argument("--json", default=None, help="also write results to this JSON file")
+    p.add_argument("--ga", action="store_true",
+                   help="also time GA generations at the config's [tune] budget (e.g. --config configs/paper.toml)")
+    p.add_argument("--skip-loop", action="store_true", help="skip the closed-loop table (with --ga)")
+    p.add_argument("--actuator", default="ideal", help="comma list: ideal, mlp (the actuation network in the loop)")
+    p.add_argument("--net", default=None, help="actuation network weights for 'mlp' (default: random weights, "
+                   "same cost)")
+    p.add_argument("--unroll", default="1", help="comma list of lax.scan unroll factors for the closed-loop "
+                   "table (the first also for --ga)")
+    p.add_argument("--backends", default="mjx,fused",
+                   help="comma list of plant steps measured side by side (mjx, fused; 'fused' is skipped where "
+                   "the model is outside it)")
+    p.add_argument("--grad", action="store_true",
+                   help="time forward vs jax.value_and_grad of the smooth law loss at each --batches, --horizon")
+    return p
+
+
+# --help answers before JAX loads (the imports below take seconds)
+if __name__ == "__main__" and common.help_requested():
+    build_parser().parse_args()
+
+import dataclasses  # noqa: E402
+import os  # noqa: E402
+import platform  # noqa: E402
+import re  # noqa: E402
+import time  # noqa: E402
+
+import drsmc_jax  # noqa: E402,F401  (sets the CPU XLA flag before JAX starts)
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from mujoco import rollout as mj_rollout  # noqa: E402
+
+from drsmc_jax import config as cfglib  # noqa: E402
+from drsmc_jax import controllers, io_util, signals  # noqa: E402
+from drsmc_jax.loop import Scenario, make_rollout  # noqa: E402
+from drsmc_jax.plant import resolve_backend  # noqa: E402
 
 
 _TRIVIAL = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast", "after-all", "partition-id",
@@ -247,26 +275,7 @@ def bench_grad(arm, cfg, name: str, batch: int, horizon: int, repeats: int = 3) 
 
 
 def main(argv=None):
-    p = base_parser(__doc__)
-    p.add_argument("--batches", default="64,256,1024,4096")
-    p.add_argument("--horizon", type=int, default=1000, help="control steps per rollout")
-    p.add_argument("--controller", default="pid", help="comma list of registered controllers, or 'all'")
-    p.add_argument("--c-batch", type=int, default=256, help="rollouts for the MuJoCo C figures")
-    p.add_argument("--json", default=None, help="also write results to this JSON file")
-    p.add_argument("--ga", action="store_true",
-                   help="also time GA generations at the config's [tune] budget (e.g. --config configs/paper.toml)")
-    p.add_argument("--skip-loop", action="store_true", help="skip the closed-loop table (with --ga)")
-    p.add_argument("--actuator", default="ideal", help="comma list: ideal, mlp (the actuation network in the loop)")
-    p.add_argument("--net", default=None, help="actuation network weights for 'mlp' (default: random weights, "
-                   "same cost)")
-    p.add_argument("--unroll", default="1", help="comma list of lax.scan unroll factors for the closed-loop "
-                   "table (the first also for --ga)")
-    p.add_argument("--backends", default="mjx,fused",
-                   help="comma list of plant steps measured side by side (mjx, fused; 'fused' is skipped where "
-                   "the model is outside it)")
-    p.add_argument("--grad", action="store_true",
-                   help="time forward vs jax.value_and_grad of the smooth law loss at each --batches, --horizon")
-    args = p.parse_args(argv)
+    args = build_parser().parse_args(argv)
     cfg = cfglib.load_config(args.config, args.set)
     arm = cfglib.arm_from_config(cfg)
     arms = {}
@@ -368,8 +377,7 @@ def main(argv=None):
     if pk is not None:
         print(f"device peak_bytes_in_use over the process: {pk / 2 ** 20:,.1f} MiB")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(results, f, indent=1)
+        io_util.write_json_atomic(args.json, results, indent=1)  # strict JSON: nan/inf -> null + reason
     return results
 
 

@@ -11,20 +11,36 @@ drsmc_jax/actuator_data.py). Default: 64 runs x 8 s = 512,000 samples per joint.
 """
 from __future__ import annotations
 
-import time
+from train import common
 
-import drsmc_jax  # noqa: F401  (sets the CPU XLA flag before JAX starts)
-import jax
-import jax.numpy as jnp
-import numpy as np
 
-from drsmc_jax import actuator_data, controllers, signals
-from drsmc_jax import config as cfglib
-from drsmc_jax.controllers.base import Controller
-from drsmc_jax.loop import Scenario, make_rollout
-from drsmc_jax.nominal import make_nominal
-from drsmc_jax.twin import TwinConfig, twin_actuator, twin_arm
-from train.common import base_parser, fail
+def build_parser():
+    p = common.base_parser(__doc__, prog="python -m train.collect_actuator_data")
+    p.add_argument("--runs", type=int, default=64, help="excitation runs (one random reference each)")
+    p.add_argument("--seconds", type=float, default=8.0, help="length of each run [s]")
+    p.add_argument("--seed", type=int, default=0, help="seed for the references and the twin's noise")
+    p.add_argument("--out", default="runs/actuator/twin_log.npz", help="where to write the log (NPZ)")
+    return p
+
+
+# --help answers before JAX loads (the imports below take seconds)
+if __name__ == "__main__" and common.help_requested():
+    build_parser().parse_args()
+
+import time  # noqa: E402
+
+import drsmc_jax  # noqa: E402,F401  (sets the CPU XLA flag before JAX starts)
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from drsmc_jax import actuator_data, controllers, signals  # noqa: E402
+from drsmc_jax import config as cfglib  # noqa: E402
+from drsmc_jax.controllers.base import Controller  # noqa: E402
+from drsmc_jax.loop import Scenario, make_rollout  # noqa: E402
+from drsmc_jax.nominal import make_nominal  # noqa: E402
+from drsmc_jax.twin import TwinConfig, twin_actuator, twin_arm  # noqa: E402
+from train.common import fail  # noqa: E402
 
 PAPER_PID = dict(kp=10.0, ki=0.1, kd=5.0, tf=0.002)
 
@@ -66,12 +82,7 @@ def collect(cfg, runs: int, seconds: float, seed: int, twin_cfg: TwinConfig = Tw
 
 
 def main(argv=None):
-    p = base_parser(__doc__)
-    p.add_argument("--runs", type=int, default=64)
-    p.add_argument("--seconds", type=float, default=8.0)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="runs/actuator/twin_log.npz")
-    args = p.parse_args(argv)
+    args = build_parser().parse_args(argv)
     try:
         cfg = cfglib.load_config(args.config, args.set)
     except cfglib.ConfigError as exc:

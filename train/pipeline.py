@@ -8,17 +8,29 @@ closed-loop response).
 """
 from __future__ import annotations
 
-import copy
-import dataclasses
-import pathlib
+from train import common
 
-import drsmc_jax  # noqa: F401  (sets the CPU XLA flag before JAX starts)
-import jax
-import jax.numpy as jnp
-import numpy as np
 
-from drsmc_jax import controllers, tuning
-from train import simulate, tuning_cli
+def build_parser(names=common.CONTROLLERS):
+    """`names`: the --controller choices besides 'all' (main passes the live registry)."""
+    return common.tuning_parser(__doc__, tuple(names) + ("all",), prog="python -m train.pipeline")
+
+
+# --help answers before JAX loads (the imports below take seconds)
+if __name__ == "__main__" and common.help_requested():
+    build_parser().parse_args()
+
+import copy  # noqa: E402
+import dataclasses  # noqa: E402
+import pathlib  # noqa: E402
+
+import drsmc_jax  # noqa: E402,F401  (sets the CPU XLA flag before JAX starts)
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from drsmc_jax import controllers, tuning  # noqa: E402
+from train import simulate, tuning_cli  # noqa: E402
 
 HAS_ESO = ("ladrc", "drsmc")
 
@@ -44,8 +56,7 @@ def run_one(args, cfg, arm, settings, controller: str) -> dict:
 
 
 def main(argv=None):
-    p = tuning_cli.parser(__doc__, controllers.names() + ("all",))
-    args = p.parse_args(argv)
+    args = build_parser(controllers.names()).parse_args(argv)
     cfg, arm, settings = tuning_cli.setup(args)
     names = controllers.names() if args.controller == "all" else (args.controller,)
     results = {n: run_one(args, cfg, arm, settings, n) for n in names}

@@ -12,10 +12,25 @@ is shown beside it. A hand-written <folder>/notes.md, if present, is included.
 from __future__ import annotations
 
 import argparse
-import json
-import pathlib
 
-import numpy as np
+from train import common
+
+
+def build_parser():
+    p = argparse.ArgumentParser(prog="python -m train.report", description=__doc__,
+                                formatter_class=common.HelpFormatter)
+    p.add_argument("folder", nargs="?", default="runs/reproduce", help="a train.reproduce output folder")
+    return p
+
+
+# --help answers before NumPy loads
+if __name__ == "__main__" and common.help_requested():
+    build_parser().parse_args()
+
+import json  # noqa: E402
+import pathlib  # noqa: E402
+
+import numpy as np  # noqa: E402
 
 NAMES = ("pid", "ladrc", "smc", "drsmc")
 # Table 1 of the paper (real robot, means over the 6 joints)
@@ -426,13 +441,12 @@ def claims_summary(res) -> str:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("folder", nargs="?", default="runs/reproduce")
-    args = p.parse_args(argv)
+    args = build_parser().parse_args(argv)
     f = pathlib.Path(args.folder) / "metrics.json"
     if not f.is_file():
         raise SystemExit(f"error: no metrics.json in '{args.folder}' (run python -m train.reproduce first)")
-    res = json.loads(f.read_text())
+    from drsmc_jax import io_util  # metrics.json is strict JSON: null + "<key>_reason" for inf
+    res = io_util.restore_nonfinite(json.loads(f.read_text()))
     try:
         check_layout(res)
     except LayoutError as exc:

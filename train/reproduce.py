@@ -27,31 +27,55 @@ metrics.json keys each measured block by convention first, then as before:
 """
 from __future__ import annotations
 
-import argparse
-import copy
-import csv
-import json
-import pathlib
-import platform
-import shutil
-import time
+from train import common
 
-import drsmc_jax  # noqa: F401  (sets the CPU XLA flag before JAX starts)
-import jax
-import jax.numpy as jnp
-import numpy as np
-
-from drsmc_jax import config as cfglib
-from drsmc_jax import controllers, evaluate, robust, tuning
-from drsmc_jax.controllers.base import combine
-from drsmc_jax.gains import load_gains
-from drsmc_jax.loop import stack_scenarios
-from drsmc_jax.twin import twin_actuator, twin_arm
-from train import pipeline, report, tuning_cli
-from train.common import fail
-
-PAPER_CONFIG = pathlib.Path(__file__).resolve().parent.parent / "configs" / "paper.toml"
 NAMES = ("pid", "ladrc", "smc", "drsmc")
+
+
+def build_parser():
+    p = common.tuning_parser(__doc__, NAMES, prog="python -m train.reproduce")
+    p.set_defaults(out="runs/reproduce")
+    p.add_argument("--paper", action="store_true", help="the paper's budget (configs/paper.toml) unless --config")
+    p.add_argument("--seeds", default="0,1", help="tuning seeds (comma list); tables use the first, spreads all")
+    p.add_argument("--noise-seeds", type=int, default=3, help="sensor-noise seeds per robustness case")
+    p.add_argument("--mass-scales", default="0.9,1.0,1.1",
+                   help="link mass scales of the perturbed plants (comma list)")
+    p.add_argument("--friction-scales", default="0.7,1.0,1.3",
+                   help="friction scales of the perturbed plants (comma list)")
+    p.add_argument("--skip-tune", action="store_true", help="use the gains already under <out>/tune")
+    p.add_argument("--skip-actuator", action="store_true", help="skip Fig. 3/4 (actuation network, transfer)")
+    p.add_argument("--actuator-runs", type=int, default=64, help="twin logs for the network (x 8 s)")
+    return p
+
+
+# --help answers before JAX loads (the imports below take seconds)
+if __name__ == "__main__" and common.help_requested():
+    build_parser().parse_args()
+
+import copy  # noqa: E402
+import csv  # noqa: E402
+import json  # noqa: E402
+import pathlib  # noqa: E402
+import platform  # noqa: E402
+import shutil  # noqa: E402
+import time  # noqa: E402
+
+import drsmc_jax  # noqa: E402,F401  (sets the CPU XLA flag before JAX starts)
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from drsmc_jax import config as cfglib  # noqa: E402
+from drsmc_jax import io_util  # noqa: E402
+from drsmc_jax import controllers, evaluate, robust, tuning  # noqa: E402
+from drsmc_jax.controllers.base import combine  # noqa: E402
+from drsmc_jax.gains import load_gains  # noqa: E402
+from drsmc_jax.loop import stack_scenarios  # noqa: E402
+from drsmc_jax.twin import twin_actuator, twin_arm  # noqa: E402
+from train import pipeline, report, tuning_cli  # noqa: E402
+from train.common import fail  # noqa: E402
+
+PAPER_CONFIG = cfglib.CONFIG_DIR / "paper.toml"
 FIG14_FREQS = (0.0, 0.5, 1.0, 4.0)
 METRICS = {"square": ("rise_time", "settling_time", "overshoot", "ess", "iae", "chattering"),
            "disturbance": ("M_p", "M_pp", "M_a", "iae", "chattering")}
@@ -60,17 +84,7 @@ CONVENTIONS = evaluate.CONVENTIONS
 
 
 def parse(argv):
-    p = tuning_cli.parser(__doc__, NAMES)
-    p.set_defaults(out="runs/reproduce")
-    p.add_argument("--paper", action="store_true", help="the paper's budget (configs/paper.toml) unless --config")
-    p.add_argument("--seeds", default="0,1", help="tuning seeds (comma list); tables use the first, spreads all")
-    p.add_argument("--noise-seeds", type=int, default=3, help="sensor-noise seeds per robustness case")
-    p.add_argument("--mass-scales", default="0.9,1.0,1.1")
-    p.add_argument("--friction-scales", default="0.7,1.0,1.3")
-    p.add_argument("--skip-tune", action="store_true", help="use the gains already under <out>/tune")
-    p.add_argument("--skip-actuator", action="store_true", help="skip Fig. 3/4 (actuation network, transfer)")
-    p.add_argument("--actuator-runs", type=int, default=64, help="twin logs for the network (x 8 s)")
-    args = p.parse_args(argv)
+    args = build_parser().parse_args(argv)
     if args.paper and args.config is None:
         args.config = str(PAPER_CONFIG)
     try:
@@ -458,7 +472,7 @@ def main(argv=None):
                    "gains": gain_paths, "timings": timings, "device": f"{dev.platform}:{dev.device_kind}",
                    "jax": jax.__version__, "drsmc_jax": drsmc_jax.__version__, "host": platform.node(),
                    "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
-    (out / "metrics.json").write_text(json.dumps(res, indent=1, default=float))
+    io_util.write_json_atomic(out / "metrics.json", res, indent=1)  # strict: non-finite -> null + reason
     write_csv(out / "metrics.csv", summary_rows(res), SUMMARY_FIELDS)
     write_csv(out / "robust_cases.csv", robust_rows)
     path = report.write(out, res)

@@ -13,19 +13,40 @@ true angle); the JSON holds both, {"paper": ..., "raw": ..., "units": ...}.
 """
 from __future__ import annotations
 
-import pathlib
-import time
+from train import common
 
-import drsmc_jax  # noqa: F401  (sets the CPU XLA flag before JAX starts)
-import jax
-import numpy as np
 
-from drsmc_jax import config as cfglib
-from drsmc_jax import controllers, evaluate, io_util
-from drsmc_jax.gains import GainsError, load_gains
-from drsmc_jax.controllers.base import combine
-from drsmc_jax.loop import make_rollout
-from train.common import base_parser, fail
+def build_parser(names=common.CONTROLLERS):
+    """`names`: the --controller choices (main passes the live registry)."""
+    p = common.base_parser(__doc__, prog="python -m train.simulate")
+    p.add_argument("--controller", default="pid", choices=names, help="controller to run")
+    p.add_argument("--gains", default=None, help="gains JSON (default: the config's [gains.<controller>])")
+    p.add_argument("--scenario", default="square", help="scenario name from the config (square, sine, disturbance)")
+    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
+    p.add_argument("--out", default="runs/simulate", help="folder for the plot and metrics JSON")
+    p.add_argument("--compare", action="store_true", help="run all controllers side by side")
+    p.add_argument("--gains-dir", default=None, help="with --compare: folder of <controller>.json gains files "
+                   "(default: the config's gains)")
+    return p
+
+
+# --help answers before JAX loads (the imports below take seconds)
+if __name__ == "__main__" and common.help_requested():
+    build_parser().parse_args()
+
+import pathlib  # noqa: E402
+import time  # noqa: E402
+
+import drsmc_jax  # noqa: E402,F401  (sets the CPU XLA flag before JAX starts)
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from drsmc_jax import config as cfglib  # noqa: E402
+from drsmc_jax import controllers, evaluate, io_util  # noqa: E402
+from drsmc_jax.gains import GainsError, load_gains  # noqa: E402
+from drsmc_jax.controllers.base import combine  # noqa: E402
+from drsmc_jax.loop import make_rollout  # noqa: E402
+from train.common import fail  # noqa: E402
 
 
 def _member(trace, i):
@@ -45,17 +66,46 @@ def _units(m: dict) -> dict:
             "conventions": dict(evaluate.CONVENTION_TITLES)}
 
 
+def _origin(path) -> str:
+    """The gains' origin for titles and file names: 'default' (the config) or the file's stem."""
+    if path is None:
+        return "default"
+    stem = pathlib.Path(path).stem if pathlib.Path(path).suffix == ".json" else pathlib.Path(path).name
+    return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in stem) or "gains"
+
+
+def _provenance(args, cfg, arm, controller, gains) -> dict:
+    """Who made this file from what: controller(s), scenario, joints, gains source, run settings."""
+    return {"controller": controller, "scenario": args.scenario, "joint_names": list(arm.joint_names),
+            "gains": gains, "config_file": args.config or "configs/default.toml", "overrides": list(args.set),
+            "noise_seed": args.seed, "plant_backend": arm.backend, "dt_s": arm.dt,
+            "package_version": drsmc_jax.__version__, "jax": jax.__version__,
+            "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+
+
+def _marks(cfg, scenario: str, arm) -> dict:
+    """What the plots mark: torque limits, a step's 2 % band [deg], the disturbance onset [s]."""
+    sc = cfg["scenario"][scenario]
+    band = None
+    if sc.get("form", "square") in ("square", "smooth_step"):
+        band = 0.02 * np.abs(np.broadcast_to(np.asarray(sc.get("amp_deg", 0.0), float), (arm.nj,)))
+    onset = float(sc.get("dist_t1", 0.0)) if float(sc.get("dist_tq_frac", 0.0)) > 0 else None
+    return {"rated": np.asarray(arm.rated_torque), "band": band, "onset": onset}
+
+
 def compare(args, cfg, arm, scenario, horizon, sensor) -> dict:
     names = controllers.names()
     ctrls = tuple(controllers.make(n, arm) for n in names)
-    params = []
+    params, sources = [], {}
     if args.gains_dir and not pathlib.Path(args.gains_dir).is_dir():
         raise FileNotFoundError(f"--gains-dir: no such folder '{args.gains_dir}'")
     for c in ctrls:
         f = pathlib.Path(args.gains_dir) / f"{c.name}.json" if args.gains_dir else None
         if f is not None and not f.is_file():
             print(f"{c.name}: no {f}, using the config's default gains")
-        params.append(load_gains(f, c, arm) if f is not None and f.is_file() else cfglib.default_gains(cfg, c, arm.nj, arm))
+        found = f is not None and f.is_file()
+        params.append(load_gains(f, c, arm) if found else cfglib.default_gains(cfg, c, arm.nj, arm))
+        sources[c.name] = str(f) if found else f"config [gains.{c.name}]"
     run = make_rollout(arm, combine(ctrls), horizon, sensor=sensor,
                        record=("q", "q_ref", "q_meas", "q_law", "tau", "tau_cmd"))
     run = jax.jit(jax.vmap(run, in_axes=((0, None), None)))
@@ -71,25 +121,22 @@ def compare(args, cfg, arm, scenario, horizon, sensor) -> dict:
     print("\n\n".join(evaluate.format_compare_table(per[c], c) for c in evaluate.CONVENTIONS))
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    png = out / f"compare_{args.scenario}.png"
-    evaluate.plot_compare(png, traces, arm.dt, arm.joint_names, f"comparison / {args.scenario}")
-    js = out / f"compare_{args.scenario}.json"
+    origin = "default" if not args.gains_dir else _origin(pathlib.Path(args.gains_dir).resolve().name + "-dir")
+    png = out / f"compare_{args.scenario}_{origin}.png"
+    src = "config defaults" if not args.gains_dir else f"gains from {args.gains_dir} ({', '.join(sources.values())})"
+    evaluate.plot_compare(png, traces, arm.dt, arm.joint_names,
+                          f"comparison / scenario '{args.scenario}' / {src}", **_marks(cfg, args.scenario, arm))
+    js = out / f"compare_{args.scenario}_{origin}.json"
     io_util.write_json_atomic(js, {c: {n: _display(m) for n, m in per[c].items()} for c in evaluate.CONVENTIONS}
-                              | _units(per["paper"][names[0]]), reasons=NEVER, indent=1)
+                              | _units(per["paper"][names[0]])
+                              | {"provenance": _provenance(args, cfg, arm, list(names), sources)},
+                              reasons=NEVER, indent=1)
     print(f"wrote {png} and {js}")
     return per
 
 
 def main(argv=None) -> dict:
-    p = base_parser(__doc__)
-    p.add_argument("--controller", default="pid", choices=controllers.names())
-    p.add_argument("--gains", default=None, help="gains JSON (default: the config's [gains.<controller>])")
-    p.add_argument("--scenario", default="square", help="scenario name from the config (square, sine, disturbance)")
-    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
-    p.add_argument("--out", default="runs/simulate", help="folder for the plot and metrics JSON")
-    p.add_argument("--compare", action="store_true", help="run all controllers side by side")
-    p.add_argument("--gains-dir", default=None, help="with --compare: folder of <controller>.json gains files")
-    args = p.parse_args(argv)
+    args = build_parser(controllers.names()).parse_args(argv)
     try:
         cfg = cfglib.load_config(args.config, args.set)
         arm = cfglib.arm_from_config(cfg)
@@ -111,10 +158,16 @@ def main(argv=None) -> dict:
     print("\n\n".join(evaluate.format_joint_table(m[c], arm.joint_names, c) for c in evaluate.CONVENTIONS))
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    png = out / f"{args.controller}_{args.scenario}.png"
-    evaluate.plot_trace(png, trace, arm.dt, arm.joint_names, f"{args.controller} / {args.scenario}")
-    js = out / f"{args.controller}_{args.scenario}.json"
-    io_util.write_json_atomic(js, {c: _display(m[c]) for c in evaluate.CONVENTIONS} | _units(m["paper"]),
+    origin = _origin(args.gains)
+    png = out / f"{args.controller}_{args.scenario}_{origin}.png"
+    src = f"gains {args.gains}" if args.gains else f"config defaults [gains.{args.controller}]"
+    evaluate.plot_trace(png, trace, arm.dt, arm.joint_names,
+                        f"{args.controller.upper()} / scenario '{args.scenario}' / {src}",
+                        name=args.controller, **_marks(cfg, args.scenario, arm))
+    js = out / f"{args.controller}_{args.scenario}_{origin}.json"
+    gains_src = str(args.gains) if args.gains else f"config [gains.{args.controller}]"
+    io_util.write_json_atomic(js, {c: _display(m[c]) for c in evaluate.CONVENTIONS} | _units(m["paper"])
+                              | {"provenance": _provenance(args, cfg, arm, args.controller, gains_src)},
                               reasons=NEVER, indent=1)
     print(f"wrote {png} and {js}")
     return m

@@ -11,18 +11,36 @@ current device (each compiles its own rollout).
 """
 from __future__ import annotations
 
-import csv
-import itertools
-import json
-import pathlib
-import shlex
+from train import common
 
-import drsmc_jax  # noqa: F401  (sets the CPU XLA flag before JAX starts)
-import numpy as np
 
-from drsmc_jax import controllers
-from train import tune_controller, tune_eso
-from train.common import base_parser, fail
+def build_parser(names=common.CONTROLLERS):
+    """`names`: the --controller choices (main passes the live registry)."""
+    p = common.base_parser(__doc__, prog="python -m train.sweep")
+    p.add_argument("--stage", choices=("eso", "controller"), default="controller",
+                   help="which tuning command each point runs (train.tune_eso or train.tune_controller)")
+    p.add_argument("--controller", default="drsmc", choices=names, help="controller to tune")
+    p.add_argument("--grid", action="append", default=[], help="key=v1,v2,... (cartesian product)")
+    p.add_argument("--point", action="append", default=[], help="one point: 'key=v key2=v2'")
+    p.add_argument("--out", default="runs/sweep", help="folder for point_<i>/ and the summary")
+    return p
+
+
+# --help answers before JAX loads (the imports below take seconds)
+if __name__ == "__main__" and common.help_requested():
+    build_parser().parse_args()
+
+import csv  # noqa: E402
+import itertools  # noqa: E402
+import pathlib  # noqa: E402
+import shlex  # noqa: E402
+
+import drsmc_jax  # noqa: E402,F401  (sets the CPU XLA flag before JAX starts)
+import numpy as np  # noqa: E402
+
+from drsmc_jax import controllers, io_util  # noqa: E402
+from train import tune_controller, tune_eso  # noqa: E402
+from train.common import fail  # noqa: E402
 
 
 def points_from(grids, points):
@@ -41,13 +59,7 @@ def points_from(grids, points):
 
 
 def main(argv=None):
-    p = base_parser(__doc__)
-    p.add_argument("--stage", choices=("eso", "controller"), default="controller")
-    p.add_argument("--controller", default="drsmc", choices=controllers.names())
-    p.add_argument("--grid", action="append", default=[], help="key=v1,v2,... (cartesian product)")
-    p.add_argument("--point", action="append", default=[], help="one point: 'key=v key2=v2'")
-    p.add_argument("--out", default="runs/sweep")
-    args = p.parse_args(argv)
+    args = build_parser(controllers.names()).parse_args(argv)
     pts = points_from(args.grid, args.point)
     out = pathlib.Path(args.out)
     rows = []
@@ -63,9 +75,9 @@ def main(argv=None):
         row = {"point": i, "overrides": ov, "gains": r["path"],
                "J_default": np.asarray(r["J_default"]).tolist(), "J_tuned": np.asarray(r["J_tuned"]).tolist(),
                "J_tuned_mean": float(np.mean(r["J_tuned"])), "seconds": r["result"].seconds}
-        (pdir / "point.json").write_text(json.dumps(row, indent=1))
+        io_util.write_json_atomic(pdir / "point.json", row, indent=1)
         rows.append(row)
-    (out / "summary.json").write_text(json.dumps(rows, indent=1))
+    io_util.write_json_atomic(out / "summary.json", rows, indent=1)
     with open(out / "summary.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["point", "overrides", "J_tuned_mean", "J_default_mean", "seconds", "gains"])

@@ -12,17 +12,44 @@ them). --plot writes a Fig. 3-style validation plot.
 """
 from __future__ import annotations
 
-import json
-import pathlib
-import time
+from train import common
 
-import drsmc_jax  # noqa: F401  (sets the CPU XLA flag before JAX starts)
-import jax.numpy as jnp
-import numpy as np
 
-from drsmc_jax import actuation_net as an
-from drsmc_jax import actuator_data
-from train.common import base_parser, fail
+def build_parser():
+    p = common.base_parser(__doc__, prog="python -m train.train_actuator")
+    p.add_argument("--data", default="runs/actuator/twin_log.npz", help="NPZ or CSV actuator log")
+    p.add_argument("--rate", type=float, default=None, help="sample rate [Hz] if the log does not say")
+    p.add_argument("--expect-rate", type=float, default=1000.0, help="the controller's rate the log must match")
+    p.add_argument("--out", default="runs/actuator/net.npz", help="where to write the trained network (NPZ)")
+    p.add_argument("--epochs", type=int, default=30, help="most training epochs (early stopping may end sooner)")
+    p.add_argument("--batch", type=int, default=1024, help="minibatch size")
+    p.add_argument("--lr", type=float, default=2e-3, help="adam learning rate")
+    p.add_argument("--patience", type=int, default=5,
+                   help="early stopping: epochs without a better validation loss")
+    p.add_argument("--steps-per-epoch", type=int, default=None,
+                   help="minibatches per epoch (default: training windows // --batch, about one pass)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed for the train/validation split, the initial weights and the batches")
+    p.add_argument("--plot", default=None, help="PNG path for the validation plot (default: no plot)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+# --help answers before JAX loads (the imports below take seconds)
+if __name__ == "__main__" and common.help_requested():
+    build_parser().parse_args()
+
+import json  # noqa: E402
+import pathlib  # noqa: E402
+import time  # noqa: E402
+
+import drsmc_jax  # noqa: E402,F401  (sets the CPU XLA flag before JAX starts)
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from drsmc_jax import actuation_net as an  # noqa: E402
+from drsmc_jax import actuator_data  # noqa: E402
+from train.common import fail  # noqa: E402
 
 
 def twin_step_log(joint: int = 1, level: float = 10.0, T: int = 400, k_step: int = 100) -> actuator_data.Log:
@@ -74,20 +101,7 @@ def plot_validation(path, net, log: actuator_data.Log, joint: int = 1, window: f
 
 
 def main(argv=None):
-    p = base_parser(__doc__)
-    p.add_argument("--data", default="runs/actuator/twin_log.npz", help="NPZ or CSV actuator log")
-    p.add_argument("--rate", type=float, default=None, help="sample rate [Hz] if the log does not say")
-    p.add_argument("--expect-rate", type=float, default=1000.0, help="the controller's rate the log must match")
-    p.add_argument("--out", default="runs/actuator/net.npz")
-    p.add_argument("--epochs", type=int, default=30)
-    p.add_argument("--batch", type=int, default=1024)
-    p.add_argument("--lr", type=float, default=2e-3)
-    p.add_argument("--patience", type=int, default=5)
-    p.add_argument("--steps-per-epoch", type=int, default=None)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--plot", default=None, help="PNG path for the validation plot")
-    p.add_argument("--no-progress", action="store_true")
-    args = p.parse_args(argv)
+    args = build_parser().parse_args(argv)
     try:
         log = actuator_data.read_log(args.data, rate_hz=args.rate, expect_rate=args.expect_rate)
     except actuator_data.LogError as exc:

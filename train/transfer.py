@@ -10,21 +10,36 @@ scenario) for each gain set, simulation vs twin.
 """
 from __future__ import annotations
 
-import json
-import pathlib
+from train import common
 
-import drsmc_jax  # noqa: F401  (sets the CPU XLA flag before JAX starts)
-import jax
-import numpy as np
 
-from drsmc_jax import actuation_net as an
-from drsmc_jax import config as cfglib
-from drsmc_jax import controllers, evaluate, tuning
-from drsmc_jax.actuator import ideal
-from drsmc_jax.loop import make_rollout
-from drsmc_jax.twin import twin_actuator, twin_arm
-from train import tuning_cli
-from train.common import fail
+def build_parser(names=common.CONTROLLERS):
+    """`names`: the --controller choices (main passes the live registry)."""
+    p = common.tuning_parser(__doc__, names, prog="python -m train.transfer")
+    p.add_argument("--net", default="runs/actuator/net.npz", help="trained actuation network")
+    p.add_argument("--plot", default=None, help="PNG path for the Fig. 4 style plot (default: no plot)")
+    p.set_defaults(out="runs/transfer")
+    return p
+
+
+# --help answers before JAX loads (the imports below take seconds)
+if __name__ == "__main__" and common.help_requested():
+    build_parser().parse_args()
+
+import pathlib  # noqa: E402
+
+import drsmc_jax  # noqa: E402,F401  (sets the CPU XLA flag before JAX starts)
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from drsmc_jax import actuation_net as an  # noqa: E402
+from drsmc_jax import config as cfglib  # noqa: E402
+from drsmc_jax import controllers, evaluate, io_util, tuning  # noqa: E402
+from drsmc_jax.actuator import ideal  # noqa: E402
+from drsmc_jax.loop import make_rollout  # noqa: E402
+from drsmc_jax.twin import twin_actuator, twin_arm  # noqa: E402
+from train import tuning_cli  # noqa: E402
+from train.common import fail  # noqa: E402
 
 
 def square_run(arm, plant, ctrl, params, actuator, cfg):
@@ -61,11 +76,7 @@ def plot_transfer(path, traces: dict, dt: float, joint_names) -> None:
 
 
 def main(argv=None):
-    p = tuning_cli.parser(__doc__, controllers.names())
-    p.add_argument("--net", default="runs/actuator/net.npz", help="trained actuation network")
-    p.add_argument("--plot", default=None, help="PNG path for the Fig. 4 style plot")
-    p.set_defaults(out="runs/transfer")
-    args = p.parse_args(argv)
+    args = build_parser(controllers.names()).parse_args(argv)
     cfg, arm, settings = tuning_cli.setup(args)
     try:
         net = an.load(args.net, arm.nj)
@@ -95,7 +106,7 @@ def main(argv=None):
             print(f"{tag + ' actuator':<17}{where:<7}{m['settling_time']:>10.4g}{m['overshoot']:>15.4g}"
                   f"{m['ess']:>12.4g}{m['rise_time']:>10.4g}{'  DIVERGED' if m['diverged'] else ''}")
     out = pathlib.Path(args.out)
-    (out / "transfer.json").write_text(json.dumps(rows, indent=1))
+    io_util.write_json_atomic(out / "transfer.json", rows, indent=1)
     print(f"wrote {out / 'transfer.json'}")
     if args.plot:
         plot_transfer(args.plot, traces, arm.dt, arm.joint_names)

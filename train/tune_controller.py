@@ -7,18 +7,31 @@ when train.tune_eso wrote one, else from the config. Writes <out>/<controller>.j
 """
 from __future__ import annotations
 
-import pathlib
+from train import common
 
-import drsmc_jax  # noqa: F401  (sets the CPU XLA flag before JAX starts)
 
-from drsmc_jax import controllers, tuning
-from train import tuning_cli
+def build_parser(names=common.CONTROLLERS):
+    """`names`: the --controller choices (main passes the live registry)."""
+    p = common.tuning_parser(__doc__, names, prog="python -m train.tune_controller")
+    p.add_argument("--base", default=None, help="gains JSON to start from (default: <out>/<controller>_eso.json "
+                   "if train.tune_eso wrote one, else the config's gains)")
+    return p
+
+
+# --help answers before JAX loads (the imports below take seconds)
+if __name__ == "__main__" and common.help_requested():
+    build_parser().parse_args()
+
+import pathlib  # noqa: E402
+
+import drsmc_jax  # noqa: E402,F401  (sets the CPU XLA flag before JAX starts)
+
+from drsmc_jax import controllers, tuning  # noqa: E402
+from train import tuning_cli  # noqa: E402
 
 
 def main(argv=None, stop_after=None):
-    p = tuning_cli.parser(__doc__, controllers.names())
-    p.add_argument("--base", default=None, help="gains JSON to start from")
-    args = p.parse_args(argv)
+    args = build_parser(controllers.names()).parse_args(argv)
     cfg, arm, settings = tuning_cli.setup(args)
     base_file = args.base
     eso_file = pathlib.Path(args.out) / f"{args.controller}_eso.json"

@@ -7,16 +7,27 @@ ESO (load it with train.simulate --gains or train.tune_controller --base).
 """
 from __future__ import annotations
 
-import drsmc_jax  # noqa: F401  (sets the CPU XLA flag before JAX starts)
+from train import common
 
-from drsmc_jax import tuning
-from train import tuning_cli
+
+def build_parser():
+    p = common.tuning_parser(__doc__, ("drsmc", "ladrc"), prog="python -m train.tune_eso")
+    p.add_argument("--base", default=None, help="gains JSON to start from (default: the config's gains)")
+    return p
+
+
+# --help answers before JAX loads (the imports below take seconds)
+if __name__ == "__main__" and common.help_requested():
+    build_parser().parse_args()
+
+import drsmc_jax  # noqa: E402,F401  (sets the CPU XLA flag before JAX starts)
+
+from drsmc_jax import tuning  # noqa: E402
+from train import tuning_cli  # noqa: E402
 
 
 def main(argv=None, stop_after=None):
-    p = tuning_cli.parser(__doc__, ("drsmc", "ladrc"))
-    p.add_argument("--base", default=None, help="gains JSON to start from (default: the config's gains)")
-    args = p.parse_args(argv)
+    args = build_parser().parse_args(argv)
     cfg, arm, settings = tuning_cli.setup(args)
     base = tuning_cli.load_base(args.base, cfg, arm, args.controller)
     stage = tuning.eso_stage(arm, cfg, args.controller, settings, base, sharding=tuning_cli.SHARDING)

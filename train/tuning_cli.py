@@ -1,7 +1,6 @@
 """Shared driver of train.tune_eso, train.tune_controller, train.pipeline and train.sweep."""
 from __future__ import annotations
 
-import argparse
 import json
 import pathlib
 
@@ -12,18 +11,10 @@ import numpy as np
 from drsmc_jax import config as cfglib
 from drsmc_jax import controllers, tuning
 from drsmc_jax.gains import GainsError, load_gains, save_gains
-from train.common import base_parser, fail
+from train.common import fail, tuning_parser
 
-
-def parser(description: str, controllers_allowed) -> argparse.ArgumentParser:
-    p = base_parser(description)
-    p.add_argument("--controller", default="drsmc", choices=controllers_allowed)
-    p.add_argument("--out", default="runs/tune", help="folder for gains JSON, checkpoints and summaries")
-    p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--distributed", action="store_true",
-                   help="call jax.distributed.initialize() first (multi-host; coordinator from the environment)")
-    return p
+# the parser lives in train.common (standard library only, so --help needs no JAX)
+parser = tuning_parser
 
 
 SHARDING = None  # population sharding over all devices, set by setup()
