@@ -60,7 +60,8 @@ def read_log(path, *, rate_hz: float | None = None, expect_rate: float | None = 
     """Read an NPZ or CSV actuator log, refusing missing columns, NaNs or a wrong rate."""
     p = pathlib.Path(path)
     if not p.is_file():
-        raise LogError(f"actuator log not found: '{p}'")
+        raise LogError(f"actuator log not found: '{p}' (record one from the hardware twin with "
+                       "python -m train.collect_actuator_data, or pass a robot's log with --data)")
     if p.suffix == ".csv":
         with open(p, newline="") as f:
             rows = list(csv.reader(f))

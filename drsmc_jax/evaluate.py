@@ -173,7 +173,7 @@ def plot_trace(path, trace, dt: float, joint_names, title: str = "", *, rated=No
             axes[0, j].plot(t, ql[:, j], ":", color="tab:orange", lw=1.2, label="law's reference (TD output)")
         axes[1, j].axhline(0, color="k", lw=0.5)
         axes[1, j].plot(t, qr[:, j] - q[:, j], color=color, lw=1.0, label="raw error q_d - q")
-        if ql is not None and getattr(trace, "q_meas", None) is not None:
+        if ql is not None and not np.allclose(ql, qr) and getattr(trace, "q_meas", None) is not None:
             e1 = ql[:, j] - np.rad2deg(np.asarray(trace.q_meas)[:, j])
             axes[1, j].plot(t, e1, ":", color="tab:orange", lw=1.0, label="paper e1 = law's ref - q_meas")
         axes[2, j].plot(t, tau[:, j], color=color, lw=0.8, label="motor torque")

@@ -17,7 +17,9 @@ from train import common
 
 def build_parser():
     p = common.base_parser(__doc__, prog="python -m train.train_actuator")
-    p.add_argument("--data", default="runs/actuator/twin_log.npz", help="NPZ or CSV actuator log")
+    p.add_argument("--data", default="runs/actuator/twin_log.npz",
+                   help="NPZ or CSV actuator log; a CSV names its columns tau_cmd_<j>, qvel_<j>, tau_<j> with "
+                   "joints numbered from 1, plus an optional time [s] column")
     p.add_argument("--rate", type=float, default=None, help="sample rate [Hz] if the log does not say")
     p.add_argument("--expect-rate", type=float, default=1000.0, help="the controller's rate the log must match")
     p.add_argument("--out", default="runs/actuator/net.npz", help="where to write the trained network (NPZ)")
