@@ -369,12 +369,34 @@ class GAResult(NamedTuple):
     evals_per_s: float  # candidate evaluations (candidate x scenario) per second
 
 
-def _fingerprint(stage: Stage, settings: TuneSettings, extra: str) -> str:
-    blob = json.dumps({"space": [stage.space.names, np.asarray(stage.space.lo).tolist(),
-                                 np.asarray(stage.space.hi).tolist()],
-                       "ga": settings.ga._asdict(), "seed": settings.seed, "S": settings.n_scenarios,
-                       "T": settings.horizon_s, "extra": extra}, sort_keys=True, default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+def _flat(d, prefix: str = "") -> dict:
+    out = {}
+    for k, v in (d.items() if isinstance(d, dict) else ()):
+        name = f"{prefix}.{k}" if prefix else str(k)
+        if isinstance(v, dict):
+            out.update(_flat(v, name))
+        else:
+            out[name] = v
+    return out
+
+
+def _run_identity(stage: Stage, settings: TuneSettings, extra: str, provenance: dict | None) -> dict:
+    """Everything a checkpoint's genes depend on, flattened to dotted names."""
+    ident = {"space.names": list(stage.space.names), "space.lo": np.asarray(stage.space.lo).tolist(),
+             "space.hi": np.asarray(stage.space.hi).tolist(), "seed": settings.seed,
+             "n_scenarios": settings.n_scenarios, "horizon_s": settings.horizon_s, "stage": extra}
+    ident.update({f"ga.{k}": v for k, v in settings.ga._asdict().items()})
+    ident.update(_flat(provenance or {}))
+    return json.loads(json.dumps(ident, sort_keys=True, default=str))
+
+
+def _fingerprint(ident: dict) -> str:
+    return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _differences(old: dict, new: dict) -> list[str]:
+    keys = sorted(set(old) | set(new))
+    return [f"{k}: {old.get(k, '(unset)')!r} -> {new.get(k, '(unset)')!r}" for k in keys if old.get(k) != new.get(k)]
 
 
 def population_sharding(population: int, devices=None):
@@ -392,7 +414,7 @@ def population_sharding(population: int, devices=None):
 
 def run_ga(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pathlib.Path | None = None,
            resume: bool = False, progress: bool = True, fingerprint_extra: str = "",
-           stop_after: int | None = None, sharding=None) -> GAResult:
+           stop_after: int | None = None, sharding=None, provenance: dict | None = None) -> GAResult:
     """Run the GA for settings.ga.generations, checkpointing every settings.checkpoint_every.
 
     With a stage built with `sharding` (see population_sharding), the population
@@ -400,11 +422,15 @@ def run_ga(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pat
     agree with one device to round-off (~1e-10 relative in float64, and the GA
     makes the same choices); in float32 the max-type objectives can magnify
     1-ulp differences of XLA's per-device code to ~1%.
-    `stop_after` ends the run early after that many generations (to test resume)."""
+    `stop_after` ends the run early after that many generations (to test resume).
+    `provenance`: whatever else the result depends on (config, start gains); a
+    resume is refused when any of it, or the stage's own settings, differ, and the
+    refusal names each difference."""
     c = settings.ga
     d = len(stage.space.names)
     base_key = jax.random.PRNGKey(settings.seed)
-    fp = _fingerprint(stage, settings, fingerprint_extra)
+    ident = _run_identity(stage, settings, fingerprint_extra, provenance)
+    fp = _fingerprint(ident)
     step = jax.jit(lambda k, g, f, i: ga.ga_step(k, g, f, i, c))
     start, history, hall = 0, [], []
     genes = ga.init_population(jax.random.fold_in(base_key, INIT_KEY), c.population, nj, d, seeds)
@@ -415,8 +441,10 @@ def run_ga(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pat
             raise FileNotFoundError(f"--resume: no checkpoint at '{ckpt}'")
         z = np.load(ckpt)
         if str(z["fingerprint"]) != fp:
-            raise ValueError(f"checkpoint '{ckpt}' was written by a run with different settings "
-                             "(search space, GA, seed, scenarios or horizon); refusing to resume")
+            old = json.loads(str(z["identity"])) if "identity" in z.files else {}
+            diff = _differences(old, ident) if old else ["(an older checkpoint: it does not list its settings)"]
+            raise ValueError(f"checkpoint '{ckpt}' was written by a run with different settings; refusing "
+                             f"to resume. Differences: {'; '.join(diff[:8])}{' ...' if len(diff) > 8 else ''}")
         genes, start, history = jnp.asarray(z["genes"]), int(z["generation"]), list(z["history"])
         hall = list(z["hall"])
     if sharding is not None:
@@ -460,7 +488,8 @@ def run_ga(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pat
         done = g + 1
         if ckpt is not None and (done % settings.checkpoint_every == 0 or done == c.generations):
             save_npz_atomic(ckpt, genes=np.asarray(genes), generation=done, history=np.asarray(history),
-                             hall=np.asarray(hall), fingerprint=fp, last_fitness=np.asarray(fit))
+                             hall=np.asarray(hall), fingerprint=fp, last_fitness=np.asarray(fit),
+                             identity=json.dumps(ident, sort_keys=True))
         if stop_after is not None and done >= stop_after:
             break
     if bar is not None:

@@ -249,3 +249,29 @@ def test_boundary_layer_bound_makes_chattering_laws_infeasible(arm):
     loud = b._replace(phi=b.phi.at[4].set(0.001))  # dt (k + xi/phi) = 5 on joint 5
     J = np.asarray(st.evaluate(jax.tree_util.tree_map(lambda *x: jnp.stack(x), b, loud)))
     assert np.all(np.isfinite(J[0])) and np.isinf(J[1, 4]) and np.all(np.isfinite(np.delete(J[1], 4)))
+
+
+def test_resume_refuses_any_changed_setting_and_names_it(tmp_path, capsys):
+    """A checkpoint resumes only the run that wrote it: objective weights, friction mode
+    and start gains all change the result, so each refusal names what changed."""
+    from train import tune_controller
+    args = ["--controller", "pid", "--out", str(tmp_path), "--no-progress"] + sum(
+        [["--set", s] for s in TINY + ["tune.generations=3"]], [])
+    assert tune_controller.main(args, stop_after=2)["stopped"]  # checkpoint_every=2 (TINY)
+    base = tmp_path / "start.json"
+    assert not (tmp_path / "pid.json").exists()  # stopped early: no gains written yet
+    arm = cfglib.arm_from_config(cfglib.load_config())
+    ctrl = controllers.make("pid", arm)
+    p = cfglib.default_gains(cfglib.load_config(), ctrl, arm.nj, arm)
+    from drsmc_jax.gains import save_gains
+    save_gains(base, ctrl, p._replace(kp=p.kp * 1.5), arm.joint_names)
+    for extra, named in ((["--set", "tune.law_weights.l2=100"], "config.tune.law_weights.l2"),
+                         (["--set", "arm.friction=sign"], "config.arm.friction"),
+                         (["--base", str(base)], "start.kp")):
+        with pytest.raises(SystemExit):
+            tune_controller.main(args + ["--resume"] + extra)
+        err = capsys.readouterr().err
+        assert "different settings" in err and named in err, (named, err)
+    # unchanged settings (and a changed checkpoint interval, which changes no result) resume
+    res = tune_controller.main(args + ["--resume", "--set", "tune.checkpoint_every=1"])
+    assert not res.get("stopped") and (tmp_path / "pid.json").is_file()

@@ -72,6 +72,20 @@ def closed_loop_evaluate(cfg, arm, settings, stage: tuning.Stage, controller: st
                             sharding=SHARDING).evaluate
 
 
+# settings that change how a run is computed or reported, not what the GA finds
+_NOT_RESULT = ("tune.checkpoint_every", "tune.eval_chunk", "tune.unroll", "tune.refine_steps", "tune.refine_lr",
+               "tune.refine_scenarios", "tune.refine_td_eps", "tune.refine_phi_min")
+
+
+def run_provenance(cfg, arm, base, actuator=None) -> dict:
+    """What a GA checkpoint's genes depend on beyond the stage: the whole config (but for
+    the fields in _NOT_RESULT), the arm model and the start gains."""
+    c = {k: v for k, v in tuning._flat(cfg).items() if k not in _NOT_RESULT}
+    return {"config": c, "arm_model": str(arm.path), "plant_backend": arm.backend,
+            "actuator": "ideal" if actuator is None else "given",
+            "start": {f: np.asarray(getattr(base, f)).tolist() for f in base._fields}}
+
+
 def run_stage(args, cfg, arm, settings, stage: tuning.Stage, controller: str, tag: str, label: str,
               base, *, stop_after=None, extra_meta=None, actuator=None) -> dict:
     """GA (+ optional refinement) on `stage`, then the closed-loop guard: the result is
@@ -83,7 +97,8 @@ def run_stage(args, cfg, arm, settings, stage: tuning.Stage, controller: str, ta
     try:
         res = tuning.run_ga(stage, settings, nj=arm.nj, seeds=seeds, ckpt=ckpt, resume=args.resume,
                             progress=not args.no_progress, fingerprint_extra=f"{tag}:{controller}",
-                            stop_after=stop_after, sharding=SHARDING)
+                            stop_after=stop_after, sharding=SHARDING,
+                            provenance=run_provenance(cfg, arm, base, actuator))
     except (FileNotFoundError, ValueError) as exc:
         fail(str(exc))
     if res.generations_run < settings.ga.generations:
