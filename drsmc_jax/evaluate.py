@@ -96,7 +96,18 @@ def format_joint_table(m: dict, joint_names, convention: str = "raw") -> str:
     for j, name in enumerate(joint_names):
         rows.append(f"{name:<{wn}}" + "".join(f"{display_value(k, m[k])[j]:>{w}.5g}" for k in keys))
     rows.append(f"{'mean':<{wn}}" + "".join(f"{np.mean(display_value(k, m[k])):>{w}.5g}" for k in keys))
-    return "\n".join(rows)
+    return "\n".join(rows + _inf_legend(m, keys))
+
+
+INF_MEANING = {"rise_time": "t_r inf: never reached 90 % of the step",
+               "settling_time": "t_s inf: never stayed inside the 2 % band to the end of the window"}
+
+
+def _inf_legend(m: dict, keys) -> list:
+    """One line per metric that holds inf, saying what inf means there."""
+    out = [INF_MEANING.get(k, f"{k} inf: not finite (diverged or undefined)") for k in keys
+           if k != "diverged" and np.any(~np.isfinite(np.asarray(display_value(k, m[k]), float)))]
+    return ["  (" + "; ".join(out) + ")"] if out else []
 
 
 # one colour and line style per controller, the same in every figure (DRSMC drawn last)
@@ -203,6 +214,10 @@ def format_compare_table(per_ctrl: dict, convention: str = "raw") -> str:
         lines.append(f"{label:<22}" + "".join(f"{v:>14.5g}" for v in vals))
     div = [n for n in names if bool(np.any(per_ctrl[n]["diverged"]))]
     lines.append(f"{'diverged':<22}" + "".join(f"{('yes' if n in div else 'no'):>14}" for n in names))
+    keys = [k for k, _ in rows]
+    legend = sorted({line for n in names for line in _inf_legend(per_ctrl[n], keys)})
+    if legend:
+        lines.append("  (" + "; ".join(ln.strip(" ()") for ln in legend) + ", on at least one joint)")
     return "\n".join(lines)
 
 
