@@ -207,13 +207,19 @@ def format_compare_table(per_ctrl: dict, convention: str = "raw") -> str:
     names = list(per_ctrl)
     first = per_ctrl[names[0]]
     rows = [r for r in TABLE1 + TABLE2 + EXTRA if r[0] in first]
-    head = f"{'':<22}" + "".join(f"{n.upper():>14}" for n in names)
+    def label_of(key, label):  # the JSON's key first, the paper's symbol beside it
+        sym, unit = label.split(" [")
+        return f"{key} [{unit}" if sym.lower() == key.lower() or sym == "IAE" else f"{key} ({sym}) [{unit}"
+
+    labels = [label_of(k, lab) for k, lab in rows]
+    wl = max([22] + [len(x) + 2 for x in labels])
+    head = f"{'':<{wl}}" + "".join(f"{n.upper():>14}" for n in names)
     lines = [CONVENTION_TITLES[convention], head, "-" * len(head)]
-    for key, label in rows:
+    for (key, _), label in zip(rows, labels):
         vals = [float(np.mean(display_value(key, per_ctrl[n][key]))) for n in names]
-        lines.append(f"{label:<22}" + "".join(f"{v:>14.5g}" for v in vals))
+        lines.append(f"{label:<{wl}}" + "".join(f"{v:>14.5g}" for v in vals))
     div = [n for n in names if bool(np.any(per_ctrl[n]["diverged"]))]
-    lines.append(f"{'diverged':<22}" + "".join(f"{('yes' if n in div else 'no'):>14}" for n in names))
+    lines.append(f"{'diverged':<{wl}}" + "".join(f"{('yes' if n in div else 'no'):>14}" for n in names))
     keys = [k for k, _ in rows]
     legend = sorted({line for n in names for line in _inf_legend(per_ctrl[n], keys)})
     if legend:

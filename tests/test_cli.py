@@ -67,7 +67,7 @@ def test_cpu_flag_is_set_before_jax_starts():
 def test_compare_all_four_track_the_square_wave(tmp_path, capsys):
     per = simulate.main(["--compare", "--set", "scenario.square.horizon_s=1.0", "--out", str(tmp_path)])
     out = capsys.readouterr().out
-    assert "DRSMC" in out and "e_ss [deg]" in out
+    assert "DRSMC" in out and "ess (e_ss) [deg]" in out
     assert out.index("errors: paper convention") < out.index("errors: raw (q_d - true q)")
     assert set(per) == {"paper", "raw"}
     for conv in ("paper", "raw"):
