@@ -296,7 +296,8 @@ def render(res, notes: str | None = None) -> str:
          f"(paper: 400 x 400). Wall time: tuning {t.get('tuning_s', 0):.0f} s, evaluation "
          f"{t.get('evaluation_s', 0):.0f} s, actuation network + transfer {t.get('actuation_s', 0):.0f} s.",
          "Every number below is read from `metrics.json` in this folder; the gains are in `gains/`.",
-         "The paper's Table 1 is from the real robot; here 'simulation' is the nominal MJX arm and "
+         "The paper's Table 1 is from the real robot; here 'simulation' is the nominal simulated arm "
+         f"(plant step: {meta.get('plant_backend') or meta.get('config', {}).get('tune', {}).get('backend', 'mjx')}) and "
          "'hardware twin' the perturbed arm with the twin's drives (delay, current lag, noise, ripple, "
          "Stribeck friction, +8 % links, 0.5 kg payload), which no tuner saw.",
          "Errors are given in two conventions (see 'How the numbers are measured'): the **paper convention** "

@@ -471,6 +471,7 @@ def main(argv=None):
                               "scenarios_per_candidate": settings.n_scenarios, "horizon_s": settings.horizon_s},
                    "gains": gain_paths, "timings": timings, "device": f"{dev.platform}:{dev.device_kind}",
                    "jax": jax.__version__, "drsmc_jax": drsmc_jax.__version__, "host": platform.node(),
+                   "plant_backend": arm.backend,
                    "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
     io_util.write_json_atomic(out / "metrics.json", res, indent=1)  # strict: non-finite -> null + reason
     write_csv(out / "metrics.csv", summary_rows(res), SUMMARY_FIELDS)
