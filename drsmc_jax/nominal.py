@@ -22,7 +22,7 @@ class Nominal(NamedTuple):
     mass_matrix: object  # q -> D(q), (nj, nj)
     bias: object  # (q, dq) -> C0(q, dq) dq + G0(q), (nj,)
     dynamics: object  # (q, dq) -> (D, C0 dq + G0), one pass
-    lists: object  # the same with D (nested) and the bias as indexable per-entry scalars
+    lists: object  # the same with D indexable per entry (nested lists for the chain), bias (nj,)
 
 
 NOMINAL_METHODS = ("auto", "chain", "mjx")
@@ -44,8 +44,13 @@ def make_nominal(arm: Arm, model=None, method: str = "auto") -> Nominal:
         raise ValueError("nominal method 'chain' needs a mujoco.MjModel, not an mjx.Model")
     if method == "chain" or (method == "auto" and c_model is not None and chain.supported(c_model) is None):
         dyn = chain.make_dynamics(c_model)
-        return Nominal(lambda q: dyn(q, jnp.zeros_like(q))[0], lambda q, dq: dyn(q, dq)[1], dyn,
-                       chain.make_dynamics(c_model, stacked=False))
+        dyn_lists = chain.make_dynamics(c_model, stacked=False)
+
+        def lists(q, dq):
+            D, h = dyn_lists(q, dq)
+            return D, jnp.stack([jnp.asarray(x, q.dtype) for x in h])
+
+        return Nominal(lambda q: dyn(q, jnp.zeros_like(q))[0], lambda q, dq: dyn(q, dq)[1], dyn, lists)
     if model is None:
         m = arm.mjx_model
     else:

@@ -109,7 +109,6 @@ def make_smc(arm, *, td_eps: float = 0.0, switch_mode: str = "sign", nominal_mod
         e1, e2 = r1 - obs.q, r2 - dq
         sv, _, v = _reach(p.c1, p.xi, p.k, p.phi, e1, e2, switch_mode)
         D, h = nom.lists(obs.q, dq)
-        h = jnp.stack([h[i] for i in range(len(h))])
         tau_fw = friction_feedforward(p.kf, fc1, fc2, r2)
         u = jnp.clip(matvec(D, v + r3) + h + tau_fw, -u_max, u_max)
         aux = {"s": sv, "dq": dq, "q1": td.q1, "q2": td.q2, "q3": td.q3, "ref": r1, "dref": r2,
@@ -145,7 +144,6 @@ def make_drsmc(arm, *, td_eps: float = 0.0, switch_mode: str = "sign", nominal_m
         zeta23 = jnp.where(obs.t < p.t0, 1.0, 0.0)
         bound = (zeta1 * p.sigma3 + zeta23 * p.f_u) * sw - zeta23 * p.f_l
         D, h = nom.lists(obs.q, z2)
-        h = jnp.stack([h[i] for i in range(len(h))])
         tau_fw = friction_feedforward(p.kf, fc1, fc2, r2)
         u = jnp.clip(matvec(D, v + r3 - z3 + bound) + h + tau_fw, -u_max, u_max)
         b0u = spd_solve(D, u - h - tau_fw)  # D is SPD: unrolled Cholesky, no LAPACK call per step
