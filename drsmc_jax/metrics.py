@@ -11,7 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def step_metrics(y, y_ref, dt: float, k0: int, k1: int, *, band: float = 0.02,
+SETTLING_BAND = 0.02  # t_s: within 2 % of the step (Table 1)
+
+
+def step_metrics(y, y_ref, dt: float, k0: int, k1: int, *, band: float = SETTLING_BAND,
                  rise_level: float = 0.9, ss_samples: int | None = None) -> dict:
     """Metrics of the step of y_ref at sample k0, over the window [k0, k1).
 

@@ -369,12 +369,13 @@ class GAResult(NamedTuple):
     evals_per_s: float  # candidate evaluations (candidate x scenario) per second
 
 
-def _flat(d, prefix: str = "") -> dict:
+def flatten(d, prefix: str = "") -> dict:
+    """A nested dict as {dotted name: leaf}, e.g. {"tune.law_weights.l2": 10.0}."""
     out = {}
     for k, v in (d.items() if isinstance(d, dict) else ()):
         name = f"{prefix}.{k}" if prefix else str(k)
         if isinstance(v, dict):
-            out.update(_flat(v, name))
+            out.update(flatten(v, name))
         else:
             out[name] = v
     return out
@@ -386,7 +387,7 @@ def _run_identity(stage: Stage, settings: TuneSettings, extra: str, provenance: 
              "space.hi": np.asarray(stage.space.hi).tolist(), "seed": settings.seed,
              "n_scenarios": settings.n_scenarios, "horizon_s": settings.horizon_s, "stage": extra}
     ident.update({f"ga.{k}": v for k, v in settings.ga._asdict().items()})
-    ident.update(_flat(provenance or {}))
+    ident.update(flatten(provenance or {}))
     return json.loads(json.dumps(ident, sort_keys=True, default=str))
 
 

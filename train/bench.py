@@ -363,7 +363,7 @@ def main(argv=None):
         results["grad"] = []
         for name in names:
             for b in batches:
-                r = bench_grad(arms[next(iter(arms))], cfg, name, b, args.horizon)
+                r = bench_grad(next(iter(arms.values())), cfg, name, b, args.horizon)
                 results["grad"].append(r)
                 for tag in ("forward", "grad"):
                     v = r[tag]

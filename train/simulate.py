@@ -42,7 +42,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from drsmc_jax import config as cfglib  # noqa: E402
-from drsmc_jax import controllers, evaluate, io_util  # noqa: E402
+from drsmc_jax import controllers, evaluate, io_util, metrics  # noqa: E402
 from drsmc_jax.gains import GainsError, load_gains  # noqa: E402
 from drsmc_jax.controllers.base import combine  # noqa: E402
 from drsmc_jax.loop import make_rollout  # noqa: E402
@@ -83,12 +83,13 @@ def _provenance(args, cfg, arm, controller, gains) -> dict:
             "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
 
 
-def _marks(cfg, scenario: str, arm) -> dict:
+def _plot_marks(cfg, scenario: str, arm) -> dict:
     """What the plots mark: torque limits, a step's 2 % band [deg], the disturbance onset [s]."""
     sc = cfg["scenario"][scenario]
     band = None
     if sc.get("form", "square") in ("square", "smooth_step"):
-        band = 0.02 * np.abs(np.broadcast_to(np.asarray(sc.get("amp_deg", 0.0), float), (arm.nj,)))
+        amp = np.broadcast_to(np.asarray(sc.get("amp_deg", 0.0), float), (arm.nj,))
+        band = metrics.SETTLING_BAND * np.abs(amp)
     onset = float(sc.get("dist_t1", 0.0)) if float(sc.get("dist_tq_frac", 0.0)) > 0 else None
     return {"rated": np.asarray(arm.rated_torque), "band": band, "onset": onset}
 
@@ -101,9 +102,9 @@ def compare(args, cfg, arm, scenario, horizon, sensor) -> dict:
         raise FileNotFoundError(f"--gains-dir: no such folder '{args.gains_dir}'")
     for c in ctrls:
         f = pathlib.Path(args.gains_dir) / f"{c.name}.json" if args.gains_dir else None
-        if f is not None and not f.is_file():
-            print(f"{c.name}: no {f}, using the config's default gains")
         found = f is not None and f.is_file()
+        if f is not None and not found:
+            print(f"{c.name}: no {f}, using the config's default gains")
         params.append(load_gains(f, c, arm) if found else cfglib.default_gains(cfg, c, arm.nj, arm))
         sources[c.name] = str(f) if found else f"config [gains.{c.name}]"
     run = make_rollout(arm, combine(ctrls), horizon, sensor=sensor,
@@ -125,7 +126,8 @@ def compare(args, cfg, arm, scenario, horizon, sensor) -> dict:
     png = out / f"compare_{args.scenario}_{origin}.png"
     src = "config defaults" if not args.gains_dir else f"gains from {args.gains_dir} ({', '.join(sources.values())})"
     evaluate.plot_compare(png, traces, arm.dt, arm.joint_names,
-                          f"comparison / scenario '{args.scenario}' / {src}", **_marks(cfg, args.scenario, arm))
+                          f"comparison / scenario '{args.scenario}' / {src}",
+                          **_plot_marks(cfg, args.scenario, arm))
     js = out / f"compare_{args.scenario}_{origin}.json"
     io_util.write_json_atomic(js, {c: {n: _display(m) for n, m in per[c].items()} for c in evaluate.CONVENTIONS}
                               | _units(per["paper"][names[0]])
@@ -160,12 +162,12 @@ def main(argv=None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     origin = _origin(args.gains)
     png = out / f"{args.controller}_{args.scenario}_{origin}.png"
+    gains_src = str(args.gains) if args.gains else f"config [gains.{args.controller}]"
     src = f"gains {args.gains}" if args.gains else f"config defaults [gains.{args.controller}]"
     evaluate.plot_trace(png, trace, arm.dt, arm.joint_names,
                         f"{args.controller.upper()} / scenario '{args.scenario}' / {src}",
-                        name=args.controller, **_marks(cfg, args.scenario, arm))
+                        name=args.controller, **_plot_marks(cfg, args.scenario, arm))
     js = out / f"{args.controller}_{args.scenario}_{origin}.json"
-    gains_src = str(args.gains) if args.gains else f"config [gains.{args.controller}]"
     io_util.write_json_atomic(js, {c: _display(m[c]) for c in evaluate.CONVENTIONS} | _units(m["paper"])
                               | {"provenance": _provenance(args, cfg, arm, args.controller, gains_src)},
                               reasons=NEVER, indent=1)

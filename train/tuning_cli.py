@@ -80,7 +80,7 @@ _NOT_RESULT = ("tune.checkpoint_every", "tune.eval_chunk", "tune.unroll", "tune.
 def run_provenance(cfg, arm, base, actuator=None) -> dict:
     """What a GA checkpoint's genes depend on beyond the stage: the whole config (but for
     the fields in _NOT_RESULT), the arm model and the start gains."""
-    c = {k: v for k, v in tuning._flat(cfg).items() if k not in _NOT_RESULT}
+    c = {k: v for k, v in tuning.flatten(cfg).items() if k not in _NOT_RESULT}
     return {"config": c, "arm_model": str(arm.path), "plant_backend": arm.backend,
             "actuator": "ideal" if actuator is None else "given",
             "start": {f: np.asarray(getattr(base, f)).tolist() for f in base._fields}}
