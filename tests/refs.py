@@ -172,3 +172,11 @@ def law_run(name, p, y_seq, qd_seq, h, umax, dyn, fc1, fc2):
         u_prev, y_prev = (u - fw if name == "ladrc" else u), y.copy()
         out.append(u)
     return np.array(out)
+
+
+# a two-branch tree of hinges: what the serial-chain dynamics and the fused step refuse
+BRANCHED_MJCF = """<mujoco><worldbody>
+  <body><joint type="hinge" axis="0 0 1"/><geom size=".1" mass="1"/>
+    <body pos="1 0 0"><joint type="hinge"/><geom size=".1" mass="1"/></body>
+    <body pos="0 1 0"><joint type="hinge"/><geom size=".1" mass="1"/></body>
+  </body></worldbody></mujoco>"""

@@ -13,6 +13,7 @@ from drsmc_jax import config as cfglib
 from drsmc_jax import controllers, robust, tuning
 from drsmc_jax.loop import make_rollout
 from drsmc_jax.plant import PlantState, c_physics_step, load_arm, physics_step, resolve_backend
+from tests import refs
 
 CONTROLLERS = ("pid", "ladrc", "smc", "drsmc")
 
@@ -66,13 +67,12 @@ def test_perturbed_plant_and_gradient_agree(arms, cfg):
         p = cfglib.default_gains(cfg, c, a.nj, a)
         run = robust.make_plant_rollout(a, c, 300, record=("q",))
         loss = lambda kp: jnp.sum(run(p._replace(kp=kp), sc, heavy).q[-1] ** 2)  # noqa: E731
-        q = jax.jit(run)(p, sc, heavy).q
-        res[b] = (np.asarray(q), np.asarray(jax.jit(jax.grad(loss))(p.kp)))
+        jrun = jax.jit(run)
+        res[b] = (np.asarray(jrun(p, sc, heavy).q), np.asarray(jax.jit(jax.grad(loss))(p.kp)),
+                  np.asarray(jrun(p, sc, base).q))
     np.testing.assert_allclose(res["fused"][0], res["mjx"][0], rtol=0, atol=1e-10)
     np.testing.assert_allclose(res["fused"][1], res["mjx"][1], rtol=1e-7, atol=1e-9)
-    q_nom = jax.jit(make_rollout(arms["fused"], controllers.make("pid", arms["fused"]), 300, record=("q",)))(
-        cfglib.default_gains(cfg, controllers.make("pid", arms["fused"]), 6, arms["fused"]), sc).q
-    assert np.max(np.abs(np.asarray(q_nom) - res["fused"][0])) > 1e-4  # the perturbation mattered
+    assert np.max(np.abs(res["fused"][2] - res["fused"][0])) > 1e-4  # the perturbation mattered
 
 
 def test_ga_makes_the_same_choices_on_both_backends(arms):
@@ -86,11 +86,7 @@ def test_ga_makes_the_same_choices_on_both_backends(arms):
 
 
 def test_backend_choice_and_refusal(arm):
-    tree = mujoco.MjModel.from_xml_string("""<mujoco><worldbody>
-      <body><joint type="hinge" axis="0 0 1"/><geom size=".1" mass="1"/>
-        <body pos="1 0 0"><joint type="hinge"/><geom size=".1" mass="1"/></body>
-        <body pos="0 1 0"><joint type="hinge"/><geom size=".1" mass="1"/></body>
-      </body></worldbody></mujoco>""")
+    tree = mujoco.MjModel.from_xml_string(refs.BRANCHED_MJCF)
     other = dataclasses.replace(arm, mj_model=tree)
     assert resolve_backend(other, "auto").backend == "mjx"
     with pytest.raises(ValueError, match="serial chain.*use 'mjx'"):

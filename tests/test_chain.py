@@ -10,6 +10,7 @@ from drsmc_jax import config as cfglib
 from drsmc_jax.loop import make_rollout
 from drsmc_jax.nominal import make_nominal
 from drsmc_jax.twin import twin_arm
+from tests import refs
 
 
 @pytest.mark.parametrize("which", ["arm", "twin"])
@@ -52,11 +53,7 @@ def test_drsmc_with_chain_nominal_gives_the_same_closed_loop(arm, cfg):
 
 
 def test_chain_refuses_what_it_cannot_do(arm):
-    tree = mujoco.MjModel.from_xml_string("""<mujoco><worldbody>
-      <body><joint type="hinge" axis="0 0 1"/><geom size=".1" mass="1"/>
-        <body pos="1 0 0"><joint type="hinge"/><geom size=".1" mass="1"/></body>
-        <body pos="0 1 0"><joint type="hinge"/><geom size=".1" mass="1"/></body>
-      </body></worldbody></mujoco>""")
+    tree = mujoco.MjModel.from_xml_string(refs.BRANCHED_MJCF)
     assert "serial chain" in chain.supported(tree)
     with pytest.raises(ValueError, match="serial chain"):
         chain.make_dynamics(tree)
