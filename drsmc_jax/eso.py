@@ -66,6 +66,13 @@ def is_stable(p: ESOParams):
     return (p.beta1 > 0) & (p.beta2 > 0) & (p.beta3 > 0) & (p.beta1 * p.beta2 > p.beta3)
 
 
+def disturbance_bandwidth(p: ESOParams):
+    """beta3 / beta2 [rad/s]: the corner of z3's first-order tracking of a slow
+    disturbance (z3 / f = beta3 / (s^3 + beta1 s^2 + beta2 s + beta3) ~ 1 / (1 + s beta2 / beta3));
+    omega_o / 3 for the bandwidth form of Eq. 10."""
+    return p.beta3 / p.beta2
+
+
 def check(p: ESOParams, who: str) -> None:
     ok = np.asarray(is_stable(jax.tree_util.tree_map(np.asarray, p)))
     if not np.all(ok):

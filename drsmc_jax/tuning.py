@@ -89,6 +89,7 @@ class TuneSettings:
     law_w: objectives.LawWeights
     unroll: int = 1  # lax.scan unroll of the rollouts (steps per loop iteration)
     bl_gain_max: float = 0.5  # bound of dt (k + xi / phi) for sliding-mode candidates (0: none)
+    eso_dist_bw_min: float = 0.0  # floor of the observer's beta3 / beta2 [rad/s] (0: none)
 
 
 def settings_from_config(cfg: dict) -> TuneSettings:
@@ -116,14 +117,16 @@ def settings_from_config(cfg: dict) -> TuneSettings:
             eso_w=objectives.ESOWeights(**{k: float(v) for k, v in t["eso_weights"].items()}),
             law_w=objectives.LawWeights(**{k: (str(v) if k == "errors" else float(v))
                                            for k, v in t["law_weights"].items()}),
-            unroll=int(t.get("unroll", 1)), bl_gain_max=float(t.get("bl_gain_max", 0.5)))
+            unroll=int(t.get("unroll", 1)), bl_gain_max=float(t.get("bl_gain_max", 0.5)),
+            eso_dist_bw_min=float(t.get("eso_dist_bw_min", 0.0)))
         objectives.check_errors(s.law_w)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"config [tune]: {exc}") from exc
     if s.n_scenarios < 1 or s.n_val_scenarios < 1 or s.horizon_s <= 0 or s.unroll < 1:
         raise ConfigError("config [tune]: n_scenarios, n_val_scenarios, unroll >= 1 and horizon_s > 0 required")
-    if s.bl_gain_max < 0:
-        raise ConfigError(f"config field 'tune.bl_gain_max' must be >= 0, got {s.bl_gain_max}")
+    for f in ("bl_gain_max", "eso_dist_bw_min"):
+        if getattr(s, f) < 0:
+            raise ConfigError(f"config field 'tune.{f}' must be >= 0, got {getattr(s, f)}")
     return s
 
 
@@ -161,12 +164,17 @@ def boundary_layer_gain(params, dt: float):
     return jnp.where(phi > 0, dt * (params.k + params.xi / jnp.where(phi > 0, phi, 1.0)), jnp.inf)
 
 
-def _feasible(params, dt: float | None = None, bl_gain_max: float = 0.0):
-    """Per-joint feasibility: Remark 1 where the params hold ESO gains, and for the
-    sliding-mode laws a boundary-layer gain within bl_gain_max (when dt is given)."""
+def _feasible(params, dt: float | None = None, bl_gain_max: float = 0.0, eso_dist_bw_min: float = 0.0):
+    """Per-joint feasibility: Remark 1 where the params hold ESO gains, with the observer's
+    disturbance bandwidth beta3 / beta2 at least eso_dist_bw_min, and for the sliding-mode
+    laws a boundary-layer gain within bl_gain_max (when dt is given)."""
     ok = None
     if all(hasattr(params, f) for f in ESO_FIELDS):
-        ok = eso_lib.is_stable(eso_lib.ESOParams(*(getattr(params, f) for f in ESO_FIELDS)))
+        ep = eso_lib.ESOParams(*(getattr(params, f) for f in ESO_FIELDS))
+        ok = eso_lib.is_stable(ep)
+        if eso_dist_bw_min > 0:
+            # float32 slack: the bandwidth-form defaults sit exactly on the 100 rad/s floor
+            ok = ok & (eso_lib.disturbance_bandwidth(ep) >= eso_dist_bw_min * (1 - 1e-5))
     if dt is not None and bl_gain_max > 0 and all(hasattr(params, f) for f in ("k", "xi", "phi")):
         bl = boundary_layer_gain(params, dt) <= bl_gain_max
         ok = bl if ok is None else ok & bl
@@ -199,13 +207,20 @@ def distribute(score_fn, sharding):
     return jax.jit(f)
 
 
-def _scorers(draw, score, base, space: ga.Space, settings: TuneSettings, sharding):
-    """fitness(genes, key) on n_scenarios drawn from key, and evaluate(params) on the
-    fixed validation draw. The draw runs in its own jit, apart from the candidates,
-    so sharding the population cannot change how it is computed."""
+def _scorers(draw, score, feasible, base, space: ga.Space, settings: TuneSettings, sharding):
+    """fitness(genes, key) on n_scenarios drawn from key (inf where `feasible` says no),
+    and evaluate(params) on the fixed validation draw: the plain closed-loop score,
+    so a guard compares what the robot does. The draw runs in its own jit, apart from
+    the candidates, so sharding the population cannot change how it is computed."""
     draw_train = jax.jit(lambda key: draw(key, settings.n_scenarios))
     draw_val = jax.jit(lambda key: draw(key, settings.n_val_scenarios))
-    score_genes = distribute(chunked(lambda genes, d: score(assemble(base, space, space.decode(genes)), d),
+
+    def masked(params, d):
+        J = score(params, d)
+        ok = feasible(params)
+        return J if ok is None else jnp.where(ok, J, jnp.inf)
+
+    score_genes = distribute(chunked(lambda genes, d: masked(assemble(base, space, space.decode(genes)), d),
                                      settings.eval_chunk), sharding)
     score_params = jax.jit(score)
     val_key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), 10 ** 6)
@@ -228,6 +243,7 @@ class Stage(NamedTuple):
     evaluate: Callable  # (params with (P,nj) leaves, key) -> (P, nj) on n_val fixed scenarios
     loss: Callable  # (genes (nj,d), scenarios) -> scalar for gradient refinement
     sample: Callable  # key -> scenarios for refinement
+    feasible: Callable = lambda params: None  # params -> (P, nj) bool, or None (no constraint)
 
 
 def _excitation(arm, cfg, horizon, unroll=1):
@@ -295,18 +311,19 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     def score(params, d):
         """params (P, nj) leaves; d batched over S -> (P, nj)."""
         J = jax.vmap(lambda p: jax.vmap(lambda dd: replay(p, dd))(d))(params)  # (P, S, nj)
-        J = jnp.where(d["diverged"][None, :, None], jnp.inf, J).mean(1)
-        ok = _feasible(params)
-        return jnp.where(ok, J, jnp.inf) if ok is not None else J
+        return jnp.where(d["diverged"][None, :, None], jnp.inf, J).mean(1)
 
-    fitness, evaluate = _scorers(data, score, base, space, settings, sharding)
+    def feasible(params):
+        return _feasible(params, eso_dist_bw_min=settings.eso_dist_bw_min)
+
+    fitness, evaluate = _scorers(data, score, feasible, base, space, settings, sharding)
 
     def loss(g, d):
         p = assemble(base, space, space.decode(g))
         return jnp.mean(jax.vmap(lambda dd: replay(p, dd))(d))
 
     return Stage("eso", space, base, fitness, evaluate, loss,
-                 lambda key: data(key, settings.refine_scenarios))
+                 lambda key: data(key, settings.refine_scenarios), feasible)
 
 
 def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None, table: str | None = None,
@@ -327,14 +344,15 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
 
     def score(params, sc):
         (J, _), div = batched(params, sc)  # (P, S, nj), (P, S)
-        J = jnp.where(div[..., None] | ~jnp.isfinite(J), jnp.inf, J).mean(1)
-        ok = _feasible(params, arm.dt, settings.bl_gain_max)
-        return jnp.where(ok, J, jnp.inf) if ok is not None else J
+        return jnp.where(div[..., None] | ~jnp.isfinite(J), jnp.inf, J).mean(1)
+
+    def feasible(params):
+        return _feasible(params, arm.dt, settings.bl_gain_max, settings.eso_dist_bw_min)
 
     def sample(key, S):
         return sample_scenarios(key, S, arm, q0, settings.train, settings.horizon_s)
 
-    fitness, evaluate = _scorers(sample, score, base, space, settings, sharding)
+    fitness, evaluate = _scorers(sample, score, feasible, base, space, settings, sharding)
 
     # gradient refinement: smooth surrogates, checkpointed scan
     if smooth or settings.refine_steps > 0:
@@ -355,7 +373,7 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
         return jnp.mean(J)
 
     return Stage("law", space, base, fitness, evaluate, loss,
-                 lambda key: sample(key, settings.refine_scenarios))
+                 lambda key: sample(key, settings.refine_scenarios), feasible)
 
 
 # ---------------------------------------------------------------- GA driver
@@ -532,11 +550,18 @@ def select(stage: Stage, result: GAResult, *, top: int = 8, hall: int = 16, star
         cand.append(np.asarray(start_genes)[None])
     cand = np.concatenate(cand, axis=0)  # (m, nj, d)
 
-    def score(genes):
-        J = np.asarray(stage.evaluate(assemble(stage.base, stage.space, stage.space.decode(jnp.asarray(genes)))))
+    def score(genes, spare_last=False):
+        params = assemble(stage.base, stage.space, stage.space.decode(jnp.asarray(genes)))
+        J = np.asarray(stage.evaluate(params))
+        ok = stage.feasible(params)
+        if ok is not None:
+            ok = np.array(ok)
+            if spare_last:  # the start is scored as it is, feasible or not
+                ok[-1] = True
+            J = np.where(ok, J, np.inf)
         return np.where(np.isfinite(J), J, np.inf)
 
-    J = score(cand)
+    J = score(cand, spare_last=start_genes is not None)
     assembled = cand[np.argmin(J, axis=0), np.arange(cand.shape[1])]
     pool = np.concatenate([assembled[None], cand], axis=0)
     Jp = np.concatenate([score(assembled[None]), J], axis=0)  # (m + 1, nj)

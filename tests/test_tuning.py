@@ -161,12 +161,18 @@ def test_diverged_and_infeasible_candidates_score_inf(arm):
     params = jax.tree_util.tree_map(lambda *x: jnp.stack(x), good, bad_nan)
     J = np.asarray(st.evaluate(params))
     assert np.all(np.isfinite(J[0])) and np.all(np.isinf(J[1]))
-    # unstable ESO gains are infeasible without crashing the batch
+    # unstable ESO gains (Remark 1) and a slow observer (beta3 / beta2 under the floor)
+    # are infeasible: the GA's fitness is inf there, without crashing the batch
     est = tuning.eso_stage(arm, cfg, "drsmc", s)
     b = est.base
     unstable = b._replace(beta3=b.beta1 * b.beta2 * 2.0)
-    J = np.asarray(est.evaluate(jax.tree_util.tree_map(lambda *x: jnp.stack(x), b, unstable)))
-    assert np.all(np.isfinite(J[0])) and np.all(np.isinf(J[1]))
+    slow = b._replace(beta3=b.beta3.at[1].set(0.5 * s.eso_dist_bw_min * b.beta2[1]))
+    ok = np.asarray(est.feasible(jax.tree_util.tree_map(lambda *x: jnp.stack(x), b, unstable, slow)))
+    assert ok[0].all() and not ok[1].any() and ok[2].tolist() == [True, False] + [True] * 4
+    genes = jnp.stack([jnp.asarray(est.space.encode(np.stack([np.asarray(getattr(p, n)) for n in est.space.names],
+                                                             -1))) for p in (b, unstable, slow)])
+    F = np.asarray(est.fitness(genes, jax.random.PRNGKey(0)))
+    assert np.all(np.isfinite(F[0])) and np.all(np.isinf(F[1])) and np.isinf(F[2, 1]) and np.isfinite(F[2, 0])
 
 
 def test_gradient_refinement_matches_fd_and_descends(arm):
@@ -212,6 +218,24 @@ def test_select_scores_the_assembled_set_as_a_whole():
     np.testing.assert_allclose(out, start)  # here only the start is no worse on both joints
 
 
+def test_select_skips_infeasible_candidates_but_scores_the_start_as_it_is():
+    from collections import namedtuple
+    P = namedtuple("P", ["x"])
+    space = ga.Space(("x",), np.zeros((1, 1)), np.ones((1, 1)), np.array([False]))
+
+    def evaluate(p):
+        return (np.asarray(p.x) - 0.2) ** 2 + 1e-3
+
+    st = tuning.Stage("toy", space, P(np.zeros(1)), None, evaluate, None, None,
+                      feasible=lambda p: np.asarray(p.x) >= 0.22)
+    genes = np.array([[[0.2]], [[0.25]], [[0.9]]])  # best J but infeasible, feasible, poor
+    res = tuning.GAResult(genes, evaluate(P(genes[..., 0])), np.zeros((1, 1)), genes[:1], 1, 0.0, 0.0)
+    out = tuning.select(st, res, top=3, hall=1, start_genes=np.array([[0.1]]))  # start infeasible
+    np.testing.assert_allclose(out, [[0.25]])
+    out = tuning.select(st, res, top=3, hall=1, start_genes=np.array([[0.21]]))  # start beats 0.25
+    np.testing.assert_allclose(out, [[0.21]])
+
+
 def test_guard_never_returns_worse_than_the_start_on_any_joint():
     from collections import namedtuple
     P = namedtuple("P", ["beta1", "kp"])
@@ -247,8 +271,12 @@ def test_boundary_layer_bound_makes_chattering_laws_infeasible(arm):
     b = st.base
     assert float(np.max(np.asarray(tuning.boundary_layer_gain(b, arm.dt)))) <= s.bl_gain_max
     loud = b._replace(phi=b.phi.at[4].set(0.001))  # dt (k + xi/phi) = 5 on joint 5
-    J = np.asarray(st.evaluate(jax.tree_util.tree_map(lambda *x: jnp.stack(x), b, loud)))
-    assert np.all(np.isfinite(J[0])) and np.isinf(J[1, 4]) and np.all(np.isfinite(np.delete(J[1], 4)))
+    both = jax.tree_util.tree_map(lambda *x: jnp.stack(x), b, loud)
+    ok = np.asarray(st.feasible(both))
+    assert ok[0].all() and not ok[1, 4] and np.delete(ok[1], 4).all()
+    # the validation score stays the plain closed loop (what a guard compares), finite here
+    J = np.asarray(st.evaluate(both))
+    assert np.all(np.isfinite(J))
 
 
 def test_resume_refuses_any_changed_setting_and_names_it(tmp_path, capsys):
