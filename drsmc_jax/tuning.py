@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from drsmc_jax import controllers, eso as eso_lib, ga, objectives, signals
+from drsmc_jax import controllers, eso as eso_lib, ga, objectives, optim, signals
 from drsmc_jax.config import ConfigError, q0_from_config, sensor_from_config
 from drsmc_jax.io_util import clear_stale_temps, save_npz_atomic
 from drsmc_jax.loop import Scenario, make_rollout
@@ -90,6 +90,8 @@ class TuneSettings:
     unroll: int = 1  # lax.scan unroll of the rollouts (steps per loop iteration)
     bl_gain_max: float = 0.5  # bound of dt (k + xi / phi) for sliding-mode candidates (0: none)
     eso_dist_bw_min: float = 0.0  # floor of the observer's beta3 / beta2 [rad/s] (0: none)
+    optimizer: str = "ga"  # population optimiser: "ga" (the paper's) or "cma" (CMA-ES, drsmc_jax.optim)
+    cma_std: float = 0.2  # CMA-ES initial step size in gene units
 
 
 def settings_from_config(cfg: dict) -> TuneSettings:
@@ -118,12 +120,18 @@ def settings_from_config(cfg: dict) -> TuneSettings:
             law_w=objectives.LawWeights(**{k: (str(v) if k == "errors" else float(v))
                                            for k, v in t["law_weights"].items()}),
             unroll=int(t.get("unroll", 1)), bl_gain_max=float(t.get("bl_gain_max", 0.5)),
-            eso_dist_bw_min=float(t.get("eso_dist_bw_min", 0.0)))
+            eso_dist_bw_min=float(t.get("eso_dist_bw_min", 0.0)),
+            optimizer=str(t.get("optimizer", "ga")), cma_std=float(t.get("cma_std", 0.2)))
         objectives.check_errors(s.law_w)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"config [tune]: {exc}") from exc
     if s.n_scenarios < 1 or s.n_val_scenarios < 1 or s.horizon_s <= 0 or s.unroll < 1:
         raise ConfigError("config [tune]: n_scenarios, n_val_scenarios, unroll >= 1 and horizon_s > 0 required")
+    if s.optimizer not in optim.OPTIMIZERS:
+        raise ConfigError(f"config field 'tune.optimizer' must be one of {list(optim.OPTIMIZERS)}, "
+                          f"got {s.optimizer!r}")
+    if not 0 < s.cma_std <= 1:
+        raise ConfigError(f"config field 'tune.cma_std' must be in (0, 1] (gene units), got {s.cma_std}")
     for f in ("bl_gain_max", "eso_dist_bw_min"):
         if getattr(s, f) < 0:
             raise ConfigError(f"config field 'tune.{f}' must be >= 0, got {getattr(s, f)}")
@@ -405,6 +413,9 @@ def _run_identity(stage: Stage, settings: TuneSettings, extra: str, provenance: 
              "space.hi": np.asarray(stage.space.hi).tolist(), "seed": settings.seed,
              "n_scenarios": settings.n_scenarios, "horizon_s": settings.horizon_s, "stage": extra}
     ident.update({f"ga.{k}": v for k, v in settings.ga._asdict().items()})
+    ident["optimizer"] = settings.optimizer
+    if settings.optimizer == "cma":
+        ident["cma_std"] = settings.cma_std
     ident.update(flatten(provenance or {}))
     return json.loads(json.dumps(ident, sort_keys=True, default=str))
 
@@ -431,10 +442,11 @@ def population_sharding(population: int, devices=None):
     return NamedSharding(Mesh(np.array(devs), ("pop",)), PartitionSpec("pop"))
 
 
-def run_ga(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pathlib.Path | None = None,
-           resume: bool = False, progress: bool = True, fingerprint_extra: str = "",
-           stop_after: int | None = None, sharding=None, provenance: dict | None = None) -> GAResult:
-    """Run the GA for settings.ga.generations, checkpointing every settings.checkpoint_every.
+def run_search(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pathlib.Path | None = None,
+               resume: bool = False, progress: bool = True, fingerprint_extra: str = "",
+               stop_after: int | None = None, sharding=None, provenance: dict | None = None) -> GAResult:
+    """Run settings.optimizer ("ga": the paper's GA, "cma": CMA-ES; drsmc_jax.optim) for
+    settings.ga.generations, checkpointing its state every settings.checkpoint_every.
 
     With a stage built with `sharding` (see population_sharding), the population
     axis lives sharded over the devices and each device scores its slice. Scores
@@ -450,9 +462,9 @@ def run_ga(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pat
     base_key = jax.random.PRNGKey(settings.seed)
     ident = _run_identity(stage, settings, fingerprint_extra, provenance)
     fp = _fingerprint(ident)
-    step = jax.jit(lambda k, g, f, i: ga.ga_step(k, g, f, i, c))
+    opt = optim.make(settings.optimizer, c, nj, d, settings.cma_std)
     start, history, hall = 0, [], []
-    genes = ga.init_population(jax.random.fold_in(base_key, INIT_KEY), c.population, nj, d, seeds)
+    state = opt.init(jax.random.fold_in(base_key, INIT_KEY), seeds)
     if resume:
         if ckpt is not None:
             clear_stale_temps(ckpt)  # a write killed mid-way (SIGKILL) left one behind
@@ -464,15 +476,16 @@ def run_ga(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pat
             diff = _differences(old, ident) if old else ["(an older checkpoint: it does not list its settings)"]
             raise ValueError(f"checkpoint '{ckpt}' was written by a run with different settings; refusing "
                              f"to resume. Differences: {'; '.join(diff[:8])}{' ...' if len(diff) > 8 else ''}")
-        genes, start, history = jnp.asarray(z["genes"]), int(z["generation"]), list(z["history"])
-        hall = list(z["hall"])
+        state = optim.restore(state, z)
+        start, history, hall = int(z["generation"]), list(z["history"]), list(z["hall"])
+    genes = state["genes"]
     if sharding is not None:
         genes = jax.device_put(genes, sharding)
     bar = None
     if progress:
         try:
             from tqdm.auto import tqdm
-            bar = tqdm(total=c.generations, initial=start, desc=f"GA {stage.name}", unit="gen", dynamic_ncols=True)
+            bar = tqdm(total=c.generations, initial=start, desc=f"{opt.name.upper()} {stage.name}", unit="gen", dynamic_ncols=True)
         except ImportError:  # pragma: no cover
             bar = None
     fit, val_best = None, None
@@ -491,7 +504,8 @@ def run_ga(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pat
         history.append(best)
         hall.append(np.asarray(ga.best_of(genes, fit)[0]))
         if g + 1 < c.generations:
-            genes = step(k_ga, genes, fit, g)
+            state = opt.tell(k_ga, state, fit, g)
+            genes = state["genes"]
             if sharding is not None:
                 genes = jax.device_put(genes, sharding)
         if bar is not None:
@@ -506,9 +520,10 @@ def run_ga(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pat
             bar.update(1)
         done = g + 1
         if ckpt is not None and (done % settings.checkpoint_every == 0 or done == c.generations):
-            save_npz_atomic(ckpt, genes=np.asarray(genes), generation=done, history=np.asarray(history),
-                             hall=np.asarray(hall), fingerprint=fp, last_fitness=np.asarray(fit),
-                             identity=json.dumps(ident, sort_keys=True))
+            save_npz_atomic(ckpt, **{k: np.asarray(v) for k, v in optim.leaves(state).items()},
+                            genes=np.asarray(genes), generation=done, history=np.asarray(history),
+                            hall=np.asarray(hall), fingerprint=fp, last_fitness=np.asarray(fit),
+                            identity=json.dumps(ident, sort_keys=True))
         if stop_after is not None and done >= stop_after:
             break
     if bar is not None:

@@ -79,7 +79,7 @@ def test_ga_makes_the_same_choices_on_both_backends(arms):
     from tests.test_tuning import TINY
     cfg = cfglib.load_config(overrides=TINY + ["tune.generations=3"])
     s = tuning.settings_from_config(cfg)
-    res = {b: tuning.run_ga(tuning.law_stage(a, cfg, "pid", s), s, nj=a.nj, progress=False)
+    res = {b: tuning.run_search(tuning.law_stage(a, cfg, "pid", s), s, nj=a.nj, progress=False)
            for b, a in arms.items()}
     np.testing.assert_array_equal(res["fused"].genes, res["mjx"].genes)
     np.testing.assert_allclose(res["fused"].fitness, res["mjx"].fitness, rtol=1e-9)

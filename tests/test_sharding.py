@@ -2,7 +2,7 @@
 
 Run in float64: there the scores agree to round-off and the GA's choices are
 identical. (In float32 the max-type objectives magnify 1-ulp differences of
-XLA's per-device code; see tuning.run_ga.)"""
+XLA's per-device code; see tuning.run_search.)"""
 import os
 import subprocess
 import sys
@@ -26,8 +26,8 @@ def test_sharded_ga_equals_unsharded(tmp_path):
         assert sh is not None and len(sh.device_set) == 4
         one = tuning.eso_stage(arm, cfg, "drsmc", s)
         four = tuning.eso_stage(arm, cfg, "drsmc", s, sharding=sh)
-        a = tuning.run_ga(four, s, nj=arm.nj, progress=False, sharding=sh)
-        b = tuning.run_ga(one, s, nj=arm.nj, progress=False)
+        a = tuning.run_search(four, s, nj=arm.nj, progress=False, sharding=sh)
+        b = tuning.run_search(one, s, nj=arm.nj, progress=False)
         np.testing.assert_array_equal(a.genes, b.genes)
         np.testing.assert_allclose(a.history, b.history, rtol=1e-8)
         l1 = tuning.law_stage(arm, cfg, "pid", s)

@@ -198,7 +198,7 @@ def bench_mujoco_c(arm, nthread: int, batch: int, nstep: int, q0) -> float:
 def bench_ga(arm, cfg, name: str, repeats: int = 3, unroll: int | None = None) -> dict:
     """Seconds per GA generation (fitness of the whole population plus the GA step) of
     the ESO and law stages at the config's budget, after compilation."""
-    from drsmc_jax import ga, tuning
+    from drsmc_jax import optim, tuning
     settings = tuning.settings_from_config(cfg)
     if unroll is not None:
         settings = dataclasses.replace(settings, unroll=unroll)
@@ -208,18 +208,19 @@ def bench_ga(arm, cfg, name: str, repeats: int = 3, unroll: int | None = None) -
     stages.append(("law", tuning.law_stage(arm, cfg, name, settings)))
     out = {}
     c = settings.ga
-    step = jax.jit(lambda k, g, f, i: ga.ga_step(k, g, f, i, c))
     for tag, st in stages:
-        genes = ga.init_population(jax.random.PRNGKey(0), c.population, arm.nj, len(st.space.names))
+        # the optimiser step the tuning commands take ([tune] optimizer)
+        opt = optim.make(settings.optimizer, c, arm.nj, len(st.space.names), settings.cma_std)
+        state = opt.init(jax.random.PRNGKey(0))
         t0 = time.perf_counter()
-        f = jax.block_until_ready(st.fitness(genes, jax.random.PRNGKey(1)))
-        g2 = jax.block_until_ready(step(jax.random.PRNGKey(2), genes, f, 0))
+        f = jax.block_until_ready(st.fitness(state["genes"], jax.random.PRNGKey(1)))
+        state = jax.block_until_ready(opt.tell(jax.random.PRNGKey(2), state, f, 0))
         compile_s = time.perf_counter() - t0
         times = []
         for r in range(repeats):
             t0 = time.perf_counter()
-            f = st.fitness(g2, jax.random.PRNGKey(3 + r))
-            g2 = jax.block_until_ready(step(jax.random.PRNGKey(9 + r), g2, f, r + 1))
+            f = st.fitness(state["genes"], jax.random.PRNGKey(3 + r))
+            state = jax.block_until_ready(opt.tell(jax.random.PRNGKey(9 + r), state, f, r + 1))
             times.append(time.perf_counter() - t0)
         sec = float(np.median(times))
         out[tag] = {"seconds_per_generation": sec, "compile_s": compile_s,

@@ -95,7 +95,7 @@ def run_stage(args, cfg, arm, settings, stage: tuning.Stage, controller: str, ta
     ckpt = out / f"{tag}.ckpt.npz"
     seeds = [stage.space.encode(np.stack([np.asarray(getattr(base, n)) for n in stage.space.names], -1))]
     try:
-        res = tuning.run_ga(stage, settings, nj=arm.nj, seeds=seeds, ckpt=ckpt, resume=args.resume,
+        res = tuning.run_search(stage, settings, nj=arm.nj, seeds=seeds, ckpt=ckpt, resume=args.resume,
                             progress=not args.no_progress, fingerprint_extra=f"{tag}:{controller}",
                             stop_after=stop_after, sharding=SHARDING,
                             provenance=run_provenance(cfg, arm, base, actuator))
