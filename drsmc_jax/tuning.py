@@ -89,7 +89,7 @@ class TuneSettings:
     law_w: objectives.LawWeights
     unroll: int = 1  # lax.scan unroll of the rollouts (steps per loop iteration)
     bl_gain_max: float = 0.5  # bound of dt (k + xi / phi) for sliding-mode candidates (0: none)
-    eso_dist_bw_min: float = 0.0  # floor of the observer's beta3 / beta2 [rad/s] (0: none)
+    eso_dist_bw_min: tuple = ()  # ((controller, floor of the observer's beta3 / beta2 [rad/s]), ...)
     optimizer: str = "ga"  # population optimiser: "ga" (the paper's) or "cma" (CMA-ES, drsmc_jax.optim)
     cma_std: float = 0.2  # CMA-ES initial step size in gene units
 
@@ -120,7 +120,7 @@ def settings_from_config(cfg: dict) -> TuneSettings:
             law_w=objectives.LawWeights(**{k: (str(v) if k == "errors" else float(v))
                                            for k, v in t["law_weights"].items()}),
             unroll=int(t.get("unroll", 1)), bl_gain_max=float(t.get("bl_gain_max", 0.5)),
-            eso_dist_bw_min=float(t.get("eso_dist_bw_min", 0.0)),
+            eso_dist_bw_min=tuple((str(k), float(v)) for k, v in t.get("eso_dist_bw_min", {}).items()),
             optimizer=str(t.get("optimizer", "ga")), cma_std=float(t.get("cma_std", 0.2)))
         objectives.check_errors(s.law_w)
     except (TypeError, ValueError) as exc:
@@ -132,9 +132,12 @@ def settings_from_config(cfg: dict) -> TuneSettings:
                           f"got {s.optimizer!r}")
     if not 0 < s.cma_std <= 1:
         raise ConfigError(f"config field 'tune.cma_std' must be in (0, 1] (gene units), got {s.cma_std}")
-    for f in ("bl_gain_max", "eso_dist_bw_min"):
-        if getattr(s, f) < 0:
-            raise ConfigError(f"config field 'tune.{f}' must be >= 0, got {getattr(s, f)}")
+    if s.bl_gain_max < 0:
+        raise ConfigError(f"config field 'tune.bl_gain_max' must be >= 0, got {s.bl_gain_max}")
+    for k, v in s.eso_dist_bw_min:
+        if k not in ("ladrc", "drsmc") or v < 0:
+            raise ConfigError(f"config field 'tune.eso_dist_bw_min.{k}' must name a law with an ESO "
+                              f"(ladrc, drsmc) and be >= 0, got {v}")
     return s
 
 
@@ -322,7 +325,7 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
         return jnp.where(d["diverged"][None, :, None], jnp.inf, J).mean(1)
 
     def feasible(params):
-        return _feasible(params, eso_dist_bw_min=settings.eso_dist_bw_min)
+        return _feasible(params, eso_dist_bw_min=dict(settings.eso_dist_bw_min).get(controller, 0.0))
 
     fitness, evaluate = _scorers(data, score, feasible, base, space, settings, sharding)
 
@@ -355,7 +358,7 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
         return jnp.where(div[..., None] | ~jnp.isfinite(J), jnp.inf, J).mean(1)
 
     def feasible(params):
-        return _feasible(params, arm.dt, settings.bl_gain_max, settings.eso_dist_bw_min)
+        return _feasible(params, arm.dt, settings.bl_gain_max, dict(settings.eso_dist_bw_min).get(controller, 0.0))
 
     def sample(key, S):
         return sample_scenarios(key, S, arm, q0, settings.train, settings.horizon_s)

@@ -166,7 +166,7 @@ def test_diverged_and_infeasible_candidates_score_inf(arm):
     est = tuning.eso_stage(arm, cfg, "drsmc", s)
     b = est.base
     unstable = b._replace(beta3=b.beta1 * b.beta2 * 2.0)
-    slow = b._replace(beta3=b.beta3.at[1].set(0.5 * s.eso_dist_bw_min * b.beta2[1]))
+    slow = b._replace(beta3=b.beta3.at[1].set(0.5 * dict(s.eso_dist_bw_min)["drsmc"] * b.beta2[1]))
     ok = np.asarray(est.feasible(jax.tree_util.tree_map(lambda *x: jnp.stack(x), b, unstable, slow)))
     assert ok[0].all() and not ok[1].any() and ok[2].tolist() == [True, False] + [True] * 4
     genes = jnp.stack([jnp.asarray(est.space.encode(np.stack([np.asarray(getattr(p, n)) for n in est.space.names],
