@@ -17,6 +17,7 @@ operators, so a run resumed from a checkpoint repeats an uninterrupted run.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import pathlib
@@ -252,7 +253,7 @@ class Stage(NamedTuple):
     base: object  # controller params the tuned fields go into
     fitness: Callable  # (genes (P,nj,d), key) -> (P, nj), inf where infeasible/diverged
     evaluate: Callable  # (params with (P,nj) leaves, key) -> (P, nj) on n_val fixed scenarios
-    loss: Callable  # (genes (nj,d), scenarios) -> scalar for gradient refinement
+    loss: Callable  # (genes (nj,d), scenarios) -> (nj,) differentiable J per joint (smooth surrogates)
     sample: Callable  # key -> scenarios for refinement
     feasible: Callable = lambda params: None  # params -> (P, nj) bool, or None (no constraint)
 
@@ -331,7 +332,7 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
 
     def loss(g, d):
         p = assemble(base, space, space.decode(g))
-        return jnp.mean(jax.vmap(lambda dd: replay(p, dd))(d))
+        return jnp.mean(jax.vmap(lambda dd: replay(p, dd))(d), axis=0)
 
     return Stage("eso", space, base, fitness, evaluate, loss,
                  lambda key: data(key, settings.refine_scenarios), feasible)
@@ -381,7 +382,7 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
         if "phi" in p._fields:  # the tanh surrogate needs a boundary layer
             p = p._replace(phi=jnp.maximum(p.phi, settings.refine_phi_min))
         (J, _), _ = srun(p, sc)
-        return jnp.mean(J)
+        return jnp.mean(J, axis=0)
 
     return Stage("law", space, base, fitness, evaluate, loss,
                  lambda key: sample(key, settings.refine_scenarios), feasible)
@@ -632,29 +633,59 @@ def guard(evaluate, start, candidates: dict, mix_fields=None) -> GuardResult:
     return GuardResult(plist[i], labels[i], J[0], J[i], dict(zip(labels, J)))
 
 
+@functools.lru_cache(maxsize=16)
+def log_loss_grad(loss):
+    """jit(value_and_grad) of sum_j log loss(g, d)_j, compiled once per stage loss."""
+    return jax.jit(jax.value_and_grad(lambda g, d: jnp.sum(jnp.log(jnp.maximum(loss(g, d), 1e-12)))))
+
+
 def refine(stage: Stage, genes, settings: TuneSettings, *, progress: bool = True):
-    """optax descent from `genes` (nj, d) through the differentiable rollout; returns
-    (genes, loss_before, loss_after) on fixed refinement scenarios."""
-    sc = stage.sample(jax.random.fold_in(jax.random.PRNGKey(settings.seed), 10 ** 6 + 1))
-    vg = jax.jit(jax.value_and_grad(stage.loss))
-    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(settings.refine_lr))
-    g = jnp.asarray(genes)
-    st = opt.init(g)
-    best_g, first, best = g, None, np.inf
+    """Gradient descent from `genes` (nj, d) through the differentiable rollout, each move
+    kept per joint only where the exact score fell.
+
+    Step: the gradient of sum_j log J_j (the stage's smooth surrogate loss, scale-free
+    across joints) on fixed refinement scenarios, through optax's Adam scaling; per
+    joint a move of eta_j gene units along it (start refine_lr). The moved set is scored exactly (stage.evaluate, the
+    law as it runs, on a check draw apart from the validation draw); joints whose exact
+    J fell keep their move and grow eta_j by 1.5, the others go back and halve it. The
+    joints are coupled, so that mix is scored again and kept only if no joint is worse.
+    Returns (genes, exact check J before (nj,), after (nj,))."""
+    base_key = jax.random.PRNGKey(settings.seed)
+    sc = stage.sample(jax.random.fold_in(base_key, 10 ** 6 + 1))
+    check_key = jax.random.fold_in(base_key, 10 ** 6 + 2)
+    vg = log_loss_grad(stage.loss)
+
+    def exact(g):
+        J = np.asarray(stage.evaluate(assemble(stage.base, stage.space, stage.space.decode(jnp.asarray(g)[None])),
+                                      check_key))[0]
+        return np.where(np.isfinite(J), J, np.inf)
+
+    g = np.asarray(genes, np.float64)
+    nj = g.shape[0]
+    J = J0 = exact(g)
+    eta = np.full(nj, settings.refine_lr)
+    adam = optax.scale_by_adam()  # the direction: per-gene scaled, with momentum across steps
+    st = adam.init(jnp.zeros(g.shape))
     for i in range(settings.refine_steps):
-        val, grad = vg(g, sc)
-        val = float(val)
-        if first is None:
-            first = val
-        if np.isfinite(val) and val < best:
-            best, best_g = val, g
-        if not bool(jnp.all(jnp.isfinite(grad))):
-            break
-        upd, st = opt.update(grad, st, g)
-        g = jnp.clip(optax.apply_updates(g, upd), 0.0, 1.0)
+        val, grad = vg(jnp.asarray(g, jnp.zeros(0).dtype), sc)
+        fin = np.all(np.isfinite(np.asarray(grad)), axis=-1)
+        d, st = adam.update(jnp.where(fin[:, None], grad, 0.0), st)
+        d = np.asarray(d, np.float64)
+        norm = np.linalg.norm(d, axis=-1)
+        ok = fin & np.isfinite(norm) & (norm > 0)
+        step = np.where(ok[:, None], d / np.where(ok, norm, 1.0)[:, None], 0.0)
+        g_try = np.clip(g - eta[:, None] * step, 0.0, 1.0)
+        J_try = exact(g_try)
+        better = ok & (J_try < J)
+        if better.any():
+            g_mix = np.where(better[:, None], g_try, g)
+            J_mix = J_try if better.all() else exact(g_mix)
+            if np.all(J_mix <= J):
+                g, J = g_mix, J_mix
+            else:
+                better[:] = False
+        eta = np.where(better, eta * 1.5, eta * 0.5)
         if progress:
-            print(f"  refine step {i + 1}/{settings.refine_steps}: loss {val:.5g}", flush=True)
-    final = float(stage.loss(g, sc))
-    if np.isfinite(final) and final < best:
-        best, best_g = final, g
-    return np.asarray(best_g), first, best
+            print(f"  refine step {i + 1}/{settings.refine_steps}: surrogate {float(val):.5g}, exact mean "
+                  f"{_mean_or_inf(J):.5g}, joints moved {(np.flatnonzero(better) + 1).tolist()}", flush=True)
+    return g.astype(np.asarray(genes).dtype), J0, J

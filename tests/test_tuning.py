@@ -94,7 +94,7 @@ def test_eso_stage_replay_equals_explicit_observer(cfg, arm):
     st = tuning.eso_stage(arm, cfg, "ladrc", s)
     d = st.sample(jax.random.PRNGKey(5))
     g = st.space.encode(np.stack([np.asarray(getattr(st.base, n)) for n in st.space.names], -1))
-    got = float(st.loss(jnp.asarray(g), d))
+    got = np.asarray(st.loss(jnp.asarray(g), d))
     p = st.base
     Js = []
     for i in range(d["y"].shape[0]):
@@ -105,7 +105,7 @@ def test_eso_stage_replay_equals_explicit_observer(cfg, arm):
         z = jax.lax.scan(body, eso_lib.eso_init(eso_lib.ESOParams(p.beta1, p.beta2, p.beta3), y[0], DT),
                          jnp.arange(y.shape[0]))[1]
         Js.append(np.asarray(objectives.eso_objective(z, d["q"][i], d["dq"][i], u, p.b0, DT, s.eso_w)[0]))
-    np.testing.assert_allclose(got, np.mean(Js), rtol=1e-9)
+    np.testing.assert_allclose(got, np.mean(Js, axis=0), rtol=1e-9)
 
 
 def test_tune_eso_small_budget_beats_defaults_and_resumes(tmp_path, capsys):
@@ -182,13 +182,19 @@ def test_gradient_refinement_matches_fd_and_descends(arm):
     st = tuning.law_stage(arm, cfg, "pid", s)
     g0 = jnp.asarray(st.space.encode(np.stack([np.asarray(getattr(st.base, n)) for n in st.space.names], -1)))
     sc = st.sample(jax.random.PRNGKey(3))
-    val, grad = jax.jit(jax.value_and_grad(st.loss))(g0, sc)
+    loss = lambda g, d: jnp.sum(st.loss(g, d))  # noqa: E731  (the per-joint surrogate J, summed)
+    val, grad = jax.jit(jax.value_and_grad(loss))(g0, sc)
     v = jnp.asarray(np.random.default_rng(0).normal(size=g0.shape))
     eps = 1e-4
-    fd = (st.loss(g0 + eps * v, sc) - st.loss(g0 - eps * v, sc)) / (2 * eps)
+    fd = (loss(g0 + eps * v, sc) - loss(g0 - eps * v, sc)) / (2 * eps)
     np.testing.assert_allclose(float(jnp.sum(grad * v)), float(fd), rtol=0.02)
+    # refinement from the defaults lowers the exact (non-surrogate) closed-loop J_e on its
+    # check scenarios: on no joint higher, in the mean lower
     g1, before, after = tuning.refine(st, g0, s, progress=False)
-    assert after < before
+    assert np.all(after <= before) and np.mean(after) < np.mean(before)
+    p1 = tuning.assemble(st.base, st.space, st.space.decode(jnp.asarray(g1)[None]))
+    check = np.asarray(st.evaluate(p1, jax.random.fold_in(jax.random.PRNGKey(s.seed), 10 ** 6 + 2)))[0]
+    np.testing.assert_allclose(check, after, rtol=1e-5)  # "after" is the exact score of what it returned
 
 
 def test_select_scores_the_assembled_set_as_a_whole():

@@ -110,9 +110,11 @@ def run_stage(args, cfg, arm, settings, stage: tuning.Stage, controller: str, ta
     refined = None
     if settings.refine_steps > 0:
         g2, l0, l1 = tuning.refine(stage, genes, settings, progress=not args.no_progress)
-        refined = {"loss_before": l0, "loss_after": l1, "steps": settings.refine_steps}
-        print(f"gradient refinement ({settings.refine_steps} steps, smooth surrogates): "
-              f"objective {l0:.5g} -> {l1:.5g}")
+        refined = {"check_before_per_joint": l0.tolist(), "check_after_per_joint": l1.tolist(),
+                   "steps": settings.refine_steps}
+        print(f"gradient refinement ({settings.refine_steps} steps, kept per joint where the exact "
+              f"{label} of {settings.n_val_scenarios} check scenarios fell): mean {np.mean(l0):.5g} -> "
+              f"{np.mean(l1):.5g}")
         candidates["GA pick + gradient refinement"] = decode(g2)
     evaluate = closed_loop_evaluate(cfg, arm, settings, stage, controller, actuator)
     g = tuning.guard(evaluate, base, candidates, mix_fields=stage.space.names)
