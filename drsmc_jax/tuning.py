@@ -339,9 +339,11 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
 
 
 def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None, table: str | None = None,
-              smooth: bool = False, actuator=None, sharding=None) -> Stage:
+              smooth: bool = False, actuator=None, sharding=None, surrogate: bool = True) -> Stage:
     """Tune `controller`'s law parameters (or the fields of [tune.bounds.<table>]) under J_e,
-    with `actuator` (default ideal; e.g. the learned actuation network) in the loop."""
+    with `actuator` (default ideal; e.g. the learned actuation network) in the loop.
+    `loss` (built with smooth or refine_steps > 0) runs the smooth surrogate law, or with
+    surrogate=False the law as it runs (for gradient diagnostics)."""
     from drsmc_jax.config import default_gains
     ctrl = controllers.make(controller, arm)
     base = default_gains(cfg, ctrl, arm.nj, arm) if base is None else base
@@ -368,8 +370,8 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
 
     # gradient refinement: smooth surrogates, checkpointed scan
     if smooth or settings.refine_steps > 0:
-        kw = {} if controller == "pid" else {"td_eps": settings.refine_td_eps}
-        if controller in ("smc", "drsmc"):
+        kw = {} if controller == "pid" or not surrogate else {"td_eps": settings.refine_td_eps}
+        if controller in ("smc", "drsmc") and surrogate:
             kw["switch_mode"] = "tanh"
         sctrl = controllers.make(controller, arm, **kw)
         srun = jax.vmap(make_rollout(arm, sctrl, horizon, sensor=sensor, reducer=red, checkpoint=True,
@@ -379,7 +381,7 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
 
     def loss(g, sc):
         p = assemble(base, space, space.decode(g))
-        if "phi" in p._fields:  # the tanh surrogate needs a boundary layer
+        if "phi" in p._fields and surrogate:  # the tanh surrogate needs a boundary layer
             p = p._replace(phi=jnp.maximum(p.phi, settings.refine_phi_min))
         (J, _), _ = srun(p, sc)
         return jnp.mean(J, axis=0)

@@ -14,7 +14,8 @@ from train import common
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 ENTRY_POINTS = ("simulate", "bench", "reproduce", "report", "tune_eso", "tune_controller", "pipeline", "sweep",
-                "transfer", "train_actuator", "collect_actuator_data", "compare_optimizers")
+                "transfer", "train_actuator", "collect_actuator_data", "compare_optimizers",
+                "grad_check")
 HEAVY = ("jax", "jaxlib", "mujoco", "numpy", "drsmc_jax")
 
 # runs the module as `python -m` does, then lists what it had imported when --help exited

@@ -51,9 +51,8 @@ def compare(arm, cfg, name: str, optimizers, grad_steps: int = 20) -> dict:
     settings = dataclasses.replace(tuning.settings_from_config(cfg), refine_steps=grad_steps)
     st = tuning.law_stage(arm, cfg, name, settings, smooth=any("grad" in o for o in optimizers))
     start = st.space.encode(np.stack([np.asarray(getattr(st.base, n)) for n in st.space.names], -1))
-    J_start = np.asarray(st.evaluate(tuning.assemble(st.base, st.space, st.space.decode(start[None]))))[0]
     rollouts = settings.ga.population * settings.n_scenarios * settings.ga.generations
-    out = {"start": {"J_e": J_start.tolist(), "J_e_mean": float(np.mean(J_start))}}
+    out = {}
     # compile before timing: the population scorer (GA and CMA share it) and the gradient
     P = settings.ga.population
     jax.block_until_ready(st.fitness(jax.numpy.broadcast_to(start, (P,) + start.shape), jax.random.PRNGKey(0)))
@@ -78,9 +77,13 @@ def compare(arm, cfg, name: str, optimizers, grad_steps: int = 20) -> dict:
             n = None  # gradient steps, not rollouts of the population budget
         secs = search_s + (picks[first][1] if opt == "ga+grad" else 0.0)
         picks[opt] = (genes, secs)
+        # start and pick scored in one batch (the guard's): float32 sliding-mode loops scored in
+        # batches of other shapes differ by a few % per joint, so every comparison is in-batch
         g = tuning.guard(st.evaluate, st.base, {opt: tuning.assemble(st.base, st.space, st.space.decode(genes))})
+        out.setdefault("start", {"J_e": np.asarray(g.J_start).tolist(), "J_e_mean": float(np.mean(g.J_start))})
         out[opt] = {"J_e": np.asarray(g.J_kept).tolist(), "J_e_mean": float(np.mean(g.J_kept)),
-                    "kept": g.label, "change_of_mean_pct": float(100 * (np.mean(g.J_kept) / np.mean(J_start) - 1)),
+                    "kept": g.label,
+                    "change_of_mean_pct": float(100 * (np.mean(g.J_kept) / np.mean(g.J_start) - 1)),
                     "joints_improved": int(np.sum(g.J_kept < g.J_start * (1 - 1e-9))),
                     "seconds": secs, "rollouts": n, "grad_steps": grad_steps if "grad" in opt else 0}
     return out
