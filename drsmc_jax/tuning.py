@@ -650,8 +650,9 @@ def refine(stage: Stage, genes, settings: TuneSettings, *, progress: bool = True
     joint a move of eta_j gene units along it (start refine_lr). The moved set is scored exactly (stage.evaluate, the
     law as it runs, on a check draw apart from the validation draw); joints whose exact
     J fell keep their move and grow eta_j by 1.5, the others go back and halve it. The
-    joints are coupled, so that mix is scored again and kept only if no joint is worse.
-    Returns (genes, exact check J before (nj,), after (nj,))."""
+    joints are coupled, so that mix is scored again and kept only if its sum of log J
+    fell. Returns the best set met by that sum (the guard then compares it with the start
+    per joint on the validation draw): (genes, exact check J before (nj,), after (nj,))."""
     base_key = jax.random.PRNGKey(settings.seed)
     sc = stage.sample(jax.random.fold_in(base_key, 10 ** 6 + 1))
     check_key = jax.random.fold_in(base_key, 10 ** 6 + 2)
@@ -664,7 +665,8 @@ def refine(stage: Stage, genes, settings: TuneSettings, *, progress: bool = True
 
     g = np.asarray(genes, np.float64)
     nj = g.shape[0]
-    J = J0 = exact(g)
+    J = J0 = J_best = exact(g)
+    g_best = g
     eta = np.full(nj, settings.refine_lr)
     adam = optax.scale_by_adam()  # the direction: per-gene scaled, with momentum across steps
     st = adam.init(jnp.zeros(g.shape))
@@ -682,12 +684,18 @@ def refine(stage: Stage, genes, settings: TuneSettings, *, progress: bool = True
         if better.any():
             g_mix = np.where(better[:, None], g_try, g)
             J_mix = J_try if better.all() else exact(g_mix)
-            if np.all(J_mix <= J):
+            if _logsum(J_mix) < _logsum(J):  # the coupled set as a whole must improve
                 g, J = g_mix, J_mix
             else:
                 better[:] = False
         eta = np.where(better, eta * 1.5, eta * 0.5)
+        if _logsum(J) < _logsum(J_best):
+            g_best, J_best = g, J
         if progress:
             print(f"  refine step {i + 1}/{settings.refine_steps}: surrogate {float(val):.5g}, exact mean "
                   f"{_mean_or_inf(J):.5g}, joints moved {(np.flatnonzero(better) + 1).tolist()}", flush=True)
-    return g.astype(np.asarray(genes).dtype), J0, J
+    return g_best.astype(np.asarray(genes).dtype), J0, J_best
+
+
+def _logsum(J) -> float:
+    return float(log_score(np.asarray(J)[None])[0])
