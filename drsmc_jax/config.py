@@ -122,7 +122,8 @@ POSITIVE_INTS = ("arm.n_substeps", "tune.population", "tune.generations", "tune.
                  "tune.refine_scenarios", "tune.unroll")
 NONNEG_INTS = ("sensor.delay_steps", "tune.elite", "tune.refine_steps", "tune.eval_chunk")
 POSITIVE = ("arm.dt", "arm.v_eps", "arm.r0_frac", "tune.horizon_s")
-NONNEG = ("sensor.noise_std_deg", "tune.bl_gain_max", "tune.eso_dist_bw_min.ladrc", "tune.eso_dist_bw_min.drsmc", "tune.mutation_scale")
+NONNEG = ("sensor.noise_std_deg", "tune.bl_gain_max", "tune.eso_dist_bw_min.ladrc", "tune.eso_dist_bw_min.drsmc",
+          "tune.mutation_scale")
 FRACTIONS = ("tune.crossover_fraction", "tune.migration_fraction", "tune.mutation_shrink", "tune.train.dist_prob")
 RANGES = ((POSITIVE_INTS, lambda v: v >= 1, "an integer >= 1"), (NONNEG_INTS, lambda v: v >= 0, "an integer >= 0"),
           (POSITIVE, lambda v: v > 0, "a number > 0"), (NONNEG, lambda v: v >= 0, "a number >= 0"),

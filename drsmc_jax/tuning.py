@@ -94,6 +94,10 @@ class TuneSettings:
     optimizer: str = "ga"  # population optimiser: "ga" (the paper's) or "cma" (CMA-ES, drsmc_jax.optim)
     cma_std: float = 0.2  # CMA-ES initial step size in gene units
 
+    def eso_floor(self, controller: str) -> float:
+        """The observer floor of `controller` (beta3 / beta2, rad/s; 0: none)."""
+        return dict(self.eso_dist_bw_min).get(controller, 0.0)
+
 
 def settings_from_config(cfg: dict) -> TuneSettings:
     t = cfg["tune"]
@@ -167,6 +171,17 @@ def assemble(base, space: ga.Space, values):
             v = jnp.asarray(getattr(base, f))
             out[f] = jnp.broadcast_to(v, lead + v.shape)
     return type(base)(**out)
+
+
+def encode(space: ga.Space, params):
+    """The genes (nj, d) of params' searched fields, in the space's [0, 1] units
+    (the inverse of `assemble` with space.decode)."""
+    return space.encode(np.stack([np.asarray(getattr(params, n)) for n in space.names], -1))
+
+
+def stage_params(stage, genes):
+    """The stage's base params with genes ((..., nj, d), gene units) in the searched fields."""
+    return assemble(stage.base, stage.space, stage.space.decode(jnp.asarray(genes)))
 
 
 def boundary_layer_gain(params, dt: float):
@@ -326,7 +341,7 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
         return jnp.where(d["diverged"][None, :, None], jnp.inf, J).mean(1)
 
     def feasible(params):
-        return _feasible(params, eso_dist_bw_min=dict(settings.eso_dist_bw_min).get(controller, 0.0))
+        return _feasible(params, eso_dist_bw_min=settings.eso_floor(controller))
 
     fitness, evaluate = _scorers(data, score, feasible, base, space, settings, sharding)
 
@@ -361,7 +376,7 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
         return jnp.where(div[..., None] | ~jnp.isfinite(J), jnp.inf, J).mean(1)
 
     def feasible(params):
-        return _feasible(params, arm.dt, settings.bl_gain_max, dict(settings.eso_dist_bw_min).get(controller, 0.0))
+        return _feasible(params, arm.dt, settings.bl_gain_max, settings.eso_floor(controller))
 
     def sample(key, S):
         return sample_scenarios(key, S, arm, q0, settings.train, settings.horizon_s)
@@ -491,7 +506,8 @@ def run_search(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt:
     if progress:
         try:
             from tqdm.auto import tqdm
-            bar = tqdm(total=c.generations, initial=start, desc=f"{opt.name.upper()} {stage.name}", unit="gen", dynamic_ncols=True)
+            bar = tqdm(total=c.generations, initial=start, desc=f"{opt.name.upper()} {stage.name}", unit="gen",
+                       dynamic_ncols=True)
         except ImportError:  # pragma: no cover
             bar = None
     fit, val_best = None, None
@@ -517,8 +533,7 @@ def run_search(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt:
         if bar is not None:
             # The training draw changes every generation, so its best jumps; the bar shows the
             # generation's best set on the fixed validation scenarios and the running best there.
-            jv = np.asarray(stage.evaluate(assemble(stage.base, stage.space,
-                                                    stage.space.decode(jnp.asarray(hall[-1])[None]))))[0]
+            jv = np.asarray(stage.evaluate(stage_params(stage, jnp.asarray(hall[-1])[None])))[0]
             val_best = jv if val_best is None else np.minimum(val_best, jv)
             bar.set_postfix_str(f"validation {stage.name} J: this gen {_mean_or_inf(jv):.4g}, "
                                 f"best so far {_mean_or_inf(val_best):.4g} (per joint "
@@ -572,7 +587,7 @@ def select(stage: Stage, result: GAResult, *, top: int = 8, hall: int = 16, star
     cand = np.concatenate(cand, axis=0)  # (m, nj, d)
 
     def score(genes, spare_last=False):
-        params = assemble(stage.base, stage.space, stage.space.decode(jnp.asarray(genes)))
+        params = stage_params(stage, genes)
         J = np.asarray(stage.evaluate(params))
         ok = stage.feasible(params)
         if ok is not None:
@@ -647,8 +662,9 @@ def refine(stage: Stage, genes, settings: TuneSettings, *, progress: bool = True
 
     Step: the gradient of sum_j log J_j (the stage's smooth surrogate loss, scale-free
     across joints) on fixed refinement scenarios, through optax's Adam scaling; per
-    joint a move of eta_j gene units along it (start refine_lr). The moved set is scored exactly (stage.evaluate, the
-    law as it runs, on a check draw apart from the validation draw); joints whose exact
+    joint a move of eta_j gene units along it (start refine_lr). The moved set is scored
+    exactly (stage.evaluate, the law as it runs, on a check draw apart from the validation
+    draw); joints whose exact
     J fell keep their move and grow eta_j by 1.5, the others go back and halve it. The
     joints are coupled, so that mix is scored again and kept only if its sum of log J
     fell. Returns the best set met by that sum (the guard then compares it with the start
@@ -659,8 +675,7 @@ def refine(stage: Stage, genes, settings: TuneSettings, *, progress: bool = True
     vg = log_loss_grad(stage.loss)
 
     def exact(g):
-        J = np.asarray(stage.evaluate(assemble(stage.base, stage.space, stage.space.decode(jnp.asarray(g)[None])),
-                                      check_key))[0]
+        J = np.asarray(stage.evaluate(stage_params(stage, np.asarray(g)[None]), check_key))[0]
         return np.where(np.isfinite(J), J, np.inf)
 
     g = np.asarray(genes, np.float64)

@@ -71,7 +71,7 @@ def test_cma_through_a_stage_resumes_to_the_same_result_and_refuses_a_switch(tmp
     s = tuning.settings_from_config(cfg)
     st = tuning.eso_stage(arm, cfg, "ladrc", s)
     d = len(st.space.names)
-    start = st.space.encode(np.stack([np.asarray(getattr(st.base, n)) for n in st.space.names], -1))[None]
+    start = tuning.encode(st.space, st.base)[None]
     full = tuning.run_search(st, s, nj=arm.nj, seeds=start, progress=False)
     ck = tmp_path / "cma.ckpt.npz"
     tuning.run_search(st, s, nj=arm.nj, seeds=start, ckpt=ck, progress=False, stop_after=3)

@@ -93,7 +93,7 @@ def test_eso_stage_replay_equals_explicit_observer(cfg, arm):
     s = tuning.settings_from_config(cfg)
     st = tuning.eso_stage(arm, cfg, "ladrc", s)
     d = st.sample(jax.random.PRNGKey(5))
-    g = st.space.encode(np.stack([np.asarray(getattr(st.base, n)) for n in st.space.names], -1))
+    g = tuning.encode(st.space, st.base)
     got = np.asarray(st.loss(jnp.asarray(g), d))
     p = st.base
     Js = []
@@ -169,8 +169,7 @@ def test_diverged_and_infeasible_candidates_score_inf(arm):
     slow = b._replace(beta3=b.beta3.at[1].set(0.5 * dict(s.eso_dist_bw_min)["drsmc"] * b.beta2[1]))
     ok = np.asarray(est.feasible(jax.tree_util.tree_map(lambda *x: jnp.stack(x), b, unstable, slow)))
     assert ok[0].all() and not ok[1].any() and ok[2].tolist() == [True, False] + [True] * 4
-    genes = jnp.stack([jnp.asarray(est.space.encode(np.stack([np.asarray(getattr(p, n)) for n in est.space.names],
-                                                             -1))) for p in (b, unstable, slow)])
+    genes = jnp.stack([jnp.asarray(tuning.encode(est.space, p)) for p in (b, unstable, slow)])
     F = np.asarray(est.fitness(genes, jax.random.PRNGKey(0)))
     assert np.all(np.isfinite(F[0])) and np.all(np.isinf(F[1])) and np.isinf(F[2, 1]) and np.isfinite(F[2, 0])
 
@@ -180,7 +179,7 @@ def test_gradient_refinement_matches_fd_and_descends(arm):
                                                "tune.refine_lr=0.02"])
     s = tuning.settings_from_config(cfg)
     st = tuning.law_stage(arm, cfg, "pid", s)
-    g0 = jnp.asarray(st.space.encode(np.stack([np.asarray(getattr(st.base, n)) for n in st.space.names], -1)))
+    g0 = jnp.asarray(tuning.encode(st.space, st.base))
     sc = st.sample(jax.random.PRNGKey(3))
     loss = lambda g, d: jnp.sum(st.loss(g, d))  # noqa: E731  (the per-joint surrogate J, summed)
     val, grad = jax.jit(jax.value_and_grad(loss))(g0, sc)
@@ -192,7 +191,7 @@ def test_gradient_refinement_matches_fd_and_descends(arm):
     # check scenarios (sum of log J over the joints, what each step must lower)
     g1, before, after = tuning.refine(st, g0, s, progress=False)
     assert np.sum(np.log(after)) < np.sum(np.log(before)) and np.mean(after) < np.mean(before)
-    p1 = tuning.assemble(st.base, st.space, st.space.decode(jnp.asarray(g1)[None]))
+    p1 = tuning.stage_params(st, jnp.asarray(g1)[None])
     check = np.asarray(st.evaluate(p1, jax.random.fold_in(jax.random.PRNGKey(s.seed), 10 ** 6 + 2)))[0]
     np.testing.assert_allclose(check, after, rtol=1e-5)  # "after" is the exact score of what it returned
 

@@ -50,7 +50,7 @@ def compare(arm, cfg, name: str, optimizers, grad_steps: int = 20) -> dict:
     """{variant: {J_e per joint and mean, seconds, rollouts}} plus the start's J_e."""
     settings = dataclasses.replace(tuning.settings_from_config(cfg), refine_steps=grad_steps)
     st = tuning.law_stage(arm, cfg, name, settings, smooth=any("grad" in o for o in optimizers))
-    start = st.space.encode(np.stack([np.asarray(getattr(st.base, n)) for n in st.space.names], -1))
+    start = tuning.encode(st.space, st.base)
     rollouts = settings.ga.population * settings.n_scenarios * settings.ga.generations
     out = {}
     # compile before timing: the population scorer (GA and CMA share it) and the gradient
@@ -79,7 +79,7 @@ def compare(arm, cfg, name: str, optimizers, grad_steps: int = 20) -> dict:
         picks[opt] = (genes, secs)
         # start and pick scored in one batch (the guard's): float32 sliding-mode loops scored in
         # batches of other shapes differ by a few % per joint, so every comparison is in-batch
-        g = tuning.guard(st.evaluate, st.base, {opt: tuning.assemble(st.base, st.space, st.space.decode(genes))})
+        g = tuning.guard(st.evaluate, st.base, {opt: tuning.stage_params(st, genes)})
         out.setdefault("start", {"J_e": np.asarray(g.J_start).tolist(), "J_e_mean": float(np.mean(g.J_start))})
         out[opt] = {"J_e": np.asarray(g.J_kept).tolist(), "J_e_mean": float(np.mean(g.J_kept)),
                     "kept": g.label,

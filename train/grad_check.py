@@ -64,17 +64,14 @@ def check(arm, cfg, name: str, gains_path, horizon_s: float, S: int, eps: float)
     sur = tuning.law_stage(arm, cfg, name, s, base=base, smooth=True)
     ex = tuning.law_stage(arm, cfg, name, s, base=sur.base, smooth=True, surrogate=False)
     names = sur.space.names
-    g0 = jnp.asarray(sur.space.encode(np.stack([np.asarray(getattr(sur.base, n)) for n in names], -1)))
+    g0 = jnp.asarray(tuning.encode(sur.space, sur.base))
     nj, d = g0.shape
     sc = sur.sample(jax.random.fold_in(jax.random.PRNGKey(s.seed), 10 ** 6 + 1))
-
-    def own(jac):  # (nj, nj, d) -> (nj, d): J_j against joint j's genes
-        return np.asarray(jac)[np.arange(nj), np.arange(nj)]
 
     t0 = time.perf_counter()
     Js, Gs = jax.jit(lambda g: (sur.loss(g, sc), jax.jacrev(sur.loss)(g, sc)))(g0)
     Je, Ge = jax.jit(lambda g: (ex.loss(g, sc), jax.jacrev(ex.loss)(g, sc)))(g0)
-    Gs, Ge, Js, Je = own(Gs), own(Ge), np.asarray(Js), np.asarray(Je)
+    Gs, Ge, Js, Je = (np.asarray(x) for x in (own(Gs, nj), own(Ge, nj), Js, Je))
     # central differences of the exact loss, one joint's one gene at a time, in one batch
     E = np.zeros((nj * d, nj, d))
     E[np.arange(nj * d), np.repeat(np.arange(nj), d), np.tile(np.arange(d), nj)] = eps
@@ -83,7 +80,7 @@ def check(arm, cfg, name: str, gains_path, horizon_s: float, S: int, eps: float)
     k = np.arange(nj * d)
     fd = ((Lp[:nj * d] - Lp[nj * d:])[k, np.repeat(np.arange(nj), d)] / (2 * eps)).reshape(nj, d)
     # per-scenario surrogate gradients
-    per = jax.jit(jax.vmap(lambda one: own_jnp(jax.jacrev(sur.loss)(g0, one), nj), in_axes=0))(
+    per = jax.jit(jax.vmap(lambda one: own(jax.jacrev(sur.loss)(g0, one), nj), in_axes=0))(
         jax.tree_util.tree_map(lambda x: x[:, None], sc))
     per = np.asarray(per)  # (S, nj, d)
     scatter = np.linalg.norm(per.std(0), axis=-1) / np.maximum(np.linalg.norm(per.mean(0), axis=-1), 1e-300)
@@ -99,7 +96,8 @@ def check(arm, cfg, name: str, gains_path, horizon_s: float, S: int, eps: float)
             "seconds": time.perf_counter() - t0, "joints": joints}
 
 
-def own_jnp(jac, nj):
+def own(jac, nj):
+    """(nj, nj, d) Jacobian of J per joint -> (nj, d): J_j against joint j's own genes."""
     import jax.numpy as jnp
     return jac[jnp.arange(nj), jnp.arange(nj)]
 
@@ -115,9 +113,9 @@ def norm_sweep(arm, cfg, name: str, gains_path, horizons, S: int) -> list:
         s = dataclasses.replace(tuning.settings_from_config(cfg), horizon_s=h, refine_scenarios=S)
         base = load_gains(gains_path, controllers.make(name, arm), arm.nj) if gains_path else None
         st = tuning.law_stage(arm, cfg, name, s, base=base, smooth=True)
-        g0 = jnp.asarray(st.space.encode(np.stack([np.asarray(getattr(st.base, n)) for n in st.space.names], -1)))
+        g0 = jnp.asarray(tuning.encode(st.space, st.base))
         sc = st.sample(jax.random.fold_in(jax.random.PRNGKey(s.seed), 10 ** 6 + 1))
-        G = np.asarray(own_jnp(jax.jit(jax.jacrev(st.loss))(g0, sc), arm.nj))
+        G = np.asarray(own(jax.jit(jax.jacrev(st.loss))(g0, sc), arm.nj))
         out.append({"horizon_s": h, "norm_per_joint": np.linalg.norm(G, axis=-1).tolist(),
                     "finite": bool(np.all(np.isfinite(G)))})
     return out

@@ -93,12 +93,12 @@ def run_stage(args, cfg, arm, settings, stage: tuning.Stage, controller: str, ta
     joint. Writes <out>/<tag>.json. Returns a result dict."""
     out = pathlib.Path(args.out)
     ckpt = out / f"{tag}.ckpt.npz"
-    seeds = [stage.space.encode(np.stack([np.asarray(getattr(base, n)) for n in stage.space.names], -1))]
+    seeds = [tuning.encode(stage.space, base)]
     try:
         res = tuning.run_search(stage, settings, nj=arm.nj, seeds=seeds, ckpt=ckpt, resume=args.resume,
-                            progress=not args.no_progress, fingerprint_extra=f"{tag}:{controller}",
-                            stop_after=stop_after, sharding=SHARDING,
-                            provenance=run_provenance(cfg, arm, base, actuator))
+                                progress=not args.no_progress, fingerprint_extra=f"{tag}:{controller}",
+                                stop_after=stop_after, sharding=SHARDING,
+                                provenance=run_provenance(cfg, arm, base, actuator))
     except (FileNotFoundError, ValueError) as exc:
         fail(str(exc))
     if res.generations_run < settings.ga.generations:
