@@ -5,7 +5,7 @@
   "controller": "pid",
   "joints": ["elfin_joint1", ...],
   "params": {"kp": [..], ...},          # per joint (or one value for all), SI units
-  "units": {"kp": "Nm/rad", ...},
+  "units": {"kp": "Nm/rad", ...},       # one per param ("1": dimensionless), informative
   "objective": null | {...},            # what the tuner reached
   "meta": {"package_version": .., "config": .., "seed": ..}
 }
@@ -16,6 +16,11 @@ schema cannot state: the joint names and count against the arm, the controller's
 parameter names, every value finite in the dtype of the run (float32 unless
 jax_enable_x64) and the controller's own stability checks. Every refusal is a
 GainsError naming the field, the value and what was expected.
+
+In memory the same gains also read as a tree by the part of the controller each field
+belongs to (`nested`: {"td": {"r0": {"value": .., "unit": "rad/s^2"}, ..}, "law": ..}),
+with `flat` its inverse and dotted names ("td.r0", `to_dotted` / `from_dotted`) for
+tables and command lines; the file keeps the flat "params" and "units".
 """
 from __future__ import annotations
 
@@ -31,10 +36,8 @@ from drsmc_jax.controllers import base
 
 SCHEMA = "drsmc-gains/1"
 SCHEMA_FILE = "gains-v1.schema.json"
-UNITS = {"kp": "Nm/rad", "ki": "Nm/(rad s)", "kd": "Nm s/rad", "tf": "s"}  # the PID's
-# Units written per controller (informative); "" where a gain has no single SI unit.
-_TD_UNITS = {"r0": "rad/s^2", "h0": "s", "r1": "rad/s^3"}
-CONTROLLER_UNITS = {"pid": UNITS, "ladrc": _TD_UNITS, "smc": {**_TD_UNITS, "tf": "s"}, "drsmc": _TD_UNITS}
+from drsmc_jax.gains_tree import (CONTROLLER_UNITS, GROUPS, UNITS, flat, from_dotted, nested,  # noqa: E402,F401
+                                 to_dotted)
 
 
 class GainsError(ValueError):
@@ -219,7 +222,7 @@ def save_gains(path, ctrl: base.Controller, params, joint_names, *, objective=No
     wrong count); the stability check is left to load time.
     """
     from drsmc_jax import __version__
-    units = CONTROLLER_UNITS.get(ctrl.name, {})
+    units = CONTROLLER_UNITS.get(ctrl.name, {})  # "" only for a controller without a table (a wrapper)
     doc = {
         "schema": SCHEMA, "controller": ctrl.name, "joints": list(joint_names),
         "params": {f: np.asarray(getattr(params, f), np.float64).tolist() for f in ctrl.params_type._fields},
