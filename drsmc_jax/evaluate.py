@@ -15,6 +15,7 @@ import numpy as np
 
 from drsmc_jax import metrics
 from drsmc_jax.objectives import ERROR_CONVENTIONS as CONVENTIONS  # the same two J_e is written on
+from drsmc_jax.scenario import ScenarioSpec
 CONVENTION_TITLES = {"paper": "errors: paper convention (e1 = law's reference - measured angle, Eq. 15)",
                      "raw": "errors: raw (q_d - true q)"}
 
@@ -38,39 +39,34 @@ def error_signals(trace, convention: str = "raw"):
     return trace.q_law - trace.q_meas, trace.q_meas
 
 
-def scenario_metrics(trace, sc_cfg: dict, dt: float, convention: str = "raw") -> dict:
-    """Per-joint metrics for a (batched or single) trace of the scenario `sc_cfg`.
+def scenario_metrics(trace, spec: ScenarioSpec, dt: float, convention: str = "raw") -> dict:
+    """Per-joint metrics for a (batched or single) trace of the scenario `spec`.
 
     Step metrics apply to square/smooth_step references (first step window);
     Table 2 metrics to scenarios with a disturbance. `convention` picks the
     error (see the module docstring); chattering (of the torque) is the same in both.
     """
+    if not isinstance(spec, ScenarioSpec):
+        raise TypeError(f"scenario_metrics takes a ScenarioSpec (config.scenario_spec), got {type(spec).__name__}")
     e, y = error_signals(trace, convention)
     T = y.shape[-2]
     out = {"iae": metrics.iae(e, dt), "ise": metrics.ise(e, dt), "chattering": metrics.chattering(trace.tau)}
-    form = sc_cfg.get("form", "square")
-    if form in ("square", "smooth_step"):
-        k0 = int(round(float(sc_cfg.get("t0", 0.0)) / dt))
-        half = 0.5 / float(sc_cfg.get("freq", 0.5)) if form == "square" else T * dt
-        k1 = min(T, k0 + int(round(half / dt)))
+    if spec.is_step:
+        k0, k1 = spec.step_window(dt, T)
         out.update(metrics.step_metrics(y, trace.q_ref, dt, k0, k1))
         if convention == "paper":  # e_ss of e1 itself, over the same samples as step_metrics' ess
             ss = max(1, (k1 - k0) // 10)
             out["ess"] = np.mean(np.abs(np.asarray(e)[..., k1 - ss:k1, :]), axis=-2)
-    frac = float(sc_cfg.get("dist_tq_frac", 0.0))
-    if frac > 0 or float(sc_cfg.get("dist_const", 0.0)) != 0:
-        f = float(sc_cfg.get("dist_freq", 4.0))
-        cycle = 1.0 / f if f > 0 else 1.0 / float(sc_cfg.get("freq", 1.0))
-        cycle = float(sc_cfg.get("metric_cycle_s", cycle))  # window of M_p-p / M_a, if set
-        out.update(metrics.disturbance_metrics(e, dt, float(sc_cfg.get("dist_t1", 0.5)), cycle))
+    if spec.has_disturbance:
+        out.update(metrics.disturbance_metrics(e, dt, float(spec.dist_t1), spec.metric_cycle()))
     out = metrics.to_numpy(out)
     out["diverged"] = np.asarray(trace.diverged)
     return out
 
 
-def both_conventions(trace, sc_cfg: dict, dt: float) -> dict:
+def both_conventions(trace, spec: ScenarioSpec, dt: float) -> dict:
     """{"paper": scenario_metrics(..., "paper"), "raw": scenario_metrics(..., "raw")}."""
-    return {c: scenario_metrics(trace, sc_cfg, dt, c) for c in CONVENTIONS}
+    return {c: scenario_metrics(trace, spec, dt, c) for c in CONVENTIONS}
 
 
 UNITS = {"rise_time": "s", "settling_time": "s", "overshoot": "%", "ess": "deg", "M_p": "deg",

@@ -63,16 +63,17 @@ def make_space(bounds: dict, nj: int) -> Space:
 
 
 class GAConfig(NamedTuple):
-    population: int = 400
-    islands: int = 4
-    elite: int = 2  # per island
-    crossover_fraction: float = 0.8
-    migration_fraction: float = 0.2
-    migration_interval: int = 20
-    tournament: int = 2
-    mutation_scale: float = 0.15  # std in gene units at generation 0
-    mutation_shrink: float = 0.9  # fraction of the scale removed by the last generation
-    generations: int = 400
+    """The GA's settings; their values come from [tune] of the config (tune.settings_from_config)."""
+    population: int
+    islands: int
+    elite: int  # per island
+    crossover_fraction: float
+    migration_fraction: float
+    migration_interval: int
+    tournament: int
+    mutation_scale: float  # std in gene units at generation 0
+    mutation_shrink: float  # fraction of the scale removed by the last generation
+    generations: int
 
 
 def check_config(c: GAConfig) -> None:

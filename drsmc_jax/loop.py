@@ -15,10 +15,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from drsmc_jax import actuator as actuator_lib
+from drsmc_jax import sensor as sensor_lib
 from drsmc_jax.controllers.base import Controller, Obs
 from drsmc_jax.plant import Arm, PlantState, physics_step
-from drsmc_jax.signals import (DEG, Disturbance, Reference, disturbance_value, reference_derivatives,
-                               reference_value, sensor_init, sensor_read)
+from drsmc_jax.sensor import SensorConfig  # noqa: F401  (the loop's sensor settings, re-exported)
+from drsmc_jax.signals import Disturbance, Reference, disturbance_value, reference_derivatives, reference_value
 
 
 class Scenario(NamedTuple):
@@ -26,11 +27,6 @@ class Scenario(NamedTuple):
     dist: Disturbance
     key: jax.Array  # PRNG key of the sensor noise
     q0: jax.Array  # (nj,) initial joint angles [rad]
-
-
-class SensorConfig(NamedTuple):
-    noise_std_deg: float = 0.001  # Sec. 4.1
-    delay_steps: int = 1  # 1 ms at 1 kHz
 
 
 class Trace(NamedTuple):
@@ -60,21 +56,20 @@ class Reducer(NamedTuple):
 
 def _make_step(arm, controller, sensor, actuator, q_bound, dq_bound, mjx_model):
     act = actuator if actuator is not None else actuator_lib.ideal(arm.rated_torque)
+    sens = sensor if isinstance(sensor, sensor_lib.Sensor) else sensor_lib.encoder(sensor)
     dt = arm.dt
-    delay = int(sensor.delay_steps)
-    noise_rad = float(sensor.noise_std_deg) * DEG
 
     def init(params, scenario):
         q0 = scenario.q0
         ps0 = PlantState(q0, jnp.zeros_like(q0))
-        return (ps0, controller.init(params, q0), sensor_init(q0, delay, scenario.key),
+        return (ps0, controller.init(params, q0), sens.init(q0, scenario.key),
                 act.init(arm.nj, q0.dtype), jnp.asarray(False))
 
     def step(params, scenario, carry, k):
         ps, cs, ss, as_, div = carry
         q0 = scenario.q0
         t = k * dt
-        q_meas, ss = sensor_read(ss, ps.qpos, noise_rad, k)
+        q_meas, ss = sens.read(ss, ps.qpos, k)
         q_ref = reference_value(scenario.ref, t)
         dq_ref, ddq_ref = reference_derivatives(scenario.ref, t)
         tau_cmd, cs, aux = controller.update(params, cs, Obs(t, k, q_meas, q_ref, dq_ref, ddq_ref,
@@ -96,7 +91,7 @@ def _make_step(arm, controller, sensor, actuator, q_bound, dq_bound, mjx_model):
 
 
 def make_rollout(arm: Arm, controller: Controller, horizon: int, *,
-                 sensor: SensorConfig = SensorConfig(), actuator: actuator_lib.Actuator | None = None,
+                 sensor: SensorConfig | sensor_lib.Sensor, actuator: actuator_lib.Actuator | None = None,
                  record: Sequence[str] = ALL_FIELDS, q_bound: float = 2 * np.pi,
                  dq_bound: float = 50.0, mjx_model=None, reducer: Reducer | None = None,
                  checkpoint: bool = False, unroll: int = 1):
@@ -136,10 +131,6 @@ def make_rollout(arm: Arm, controller: Controller, horizon: int, *,
         return Trace(**{f: out.get(f) for f in ALL_FIELDS}, diverged=carry[-1])
 
     return run
-
-
-def time_axis(arm: Arm, horizon: int) -> np.ndarray:
-    return np.arange(horizon) * arm.dt
 
 
 def stack_scenarios(scenarios: Sequence[Scenario]) -> Scenario:

@@ -31,26 +31,27 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 
+# The weights' values come from [tune.eso_weights] / [tune.law_weights] of the config.
 class ESOWeights(NamedTuple):
-    l1: float = 2.0
-    l2: float = 1.0
-    l01: float = 2.0
-    l02: float = 1.0
-    l03: float = 3.0
-    j2_eps: float = 0.5  # guard scale of J2 (torque units)
+    l1: float
+    l2: float
+    l01: float
+    l02: float
+    l03: float
+    j2_eps: float  # guard scale of J2 (torque units)
 
 
 class LawWeights(NamedTuple):
-    l1: float = 1.0
-    l2: float = 10.0
-    l3: float = 2000.0
-    e01: float = 2.0
-    e02: float = 1.0
-    T0: float = 0.3  # s
-    dT: float = 0.1  # s
-    a_min: float = 1e-3  # rad
-    l4: float = 1.0  # effort (chattering) weight, a departure from Eq. 26 (0: off)
-    errors: str = "paper"  # "paper" (Eq. 15: law's reference - measured angle) or "raw"
+    l1: float
+    l2: float
+    l3: float
+    e01: float
+    e02: float
+    T0: float  # s
+    dT: float  # s
+    a_min: float  # rad
+    l4: float  # effort (chattering) weight, a departure from Eq. 26 (0: off)
+    errors: str  # "paper" (Eq. 15: law's reference - measured angle) or "raw"
 
 
 ERROR_CONVENTIONS = ("paper", "raw")
@@ -69,7 +70,7 @@ def law_errors(w: LawWeights, q, dq, q_meas, q_ref, dq_ref, q_law, dq_law):
     return q_ref - q, dq_ref - dq
 
 
-def eso_objective(z, q, dq, u, b0, dt: float, w: ESOWeights = ESOWeights()):
+def eso_objective(z, q, dq, u, b0, dt: float, w: ESOWeights):
     """Eq. 25. z: (..., T, nj, 3) ESO states; q, dq: true states; u: torque; b0: (..., nj)."""
     T = q.shape[-2]
     t = (jnp.arange(T) * dt)[:, None]
@@ -82,7 +83,7 @@ def eso_objective(z, q, dq, u, b0, dt: float, w: ESOWeights = ESOWeights()):
     return w.l1 * J1 + w.l2 * J2, {"J1": J1, "J2": J2}
 
 
-def law_objective(tr, dt: float, w: LawWeights = LawWeights(), u_scale=1.0):
+def law_objective(tr, dt: float, w: LawWeights, u_scale=1.0):
     """Eqs. 26-27 (+ J4) on a Trace with q, dq, q_meas, q_ref, q_law, dq_law and tau;
     the raw convention's dq_d is q_d's backward difference."""
     q, dq, q_ref = tr.q, tr.dq, tr.q_ref
@@ -99,7 +100,7 @@ def law_objective(tr, dt: float, w: LawWeights = LawWeights(), u_scale=1.0):
     return w.l1 * J1 + w.l2 * J2 + w.l3 * J3 + w.l4 * J4, {"J1": J1, "J2": J2, "J3": J3, "J4": J4}
 
 
-def law_reducer(dt: float, horizon: int, w: LawWeights = LawWeights(), u_scale=1.0):
+def law_reducer(dt: float, horizon: int, w: LawWeights, u_scale=1.0):
     """J_e accumulated inside the rollout (no stored trace); equals `law_objective`.
     u_scale: (nj,) torque normalising J4 (the rated torques).
 

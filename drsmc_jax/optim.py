@@ -6,7 +6,7 @@ from state, as evosax does): `init(key, seeds)` returns the first state,
 always the population to score next, (P, nj, d) in the GA's [0, 1] gene
 units. Every joint is its own problem (the stages score joints separately),
 so CMA-ES keeps one distribution per joint (vmapped). A checkpoint is the
-state's leaves; `tuning.run_search` drives either optimiser the same way.
+state's leaves; `tune.run_search` drives either optimiser the same way.
 """
 from __future__ import annotations
 
@@ -83,7 +83,7 @@ def cma_optimizer(population: int, nj: int, d: int, std_init: float) -> Optimize
     return Optimizer("cma", init, tell)
 
 
-def make(name: str, c: ga.GAConfig, nj: int, d: int, cma_std: float = 0.2) -> Optimizer:
+def make(name: str, c: ga.GAConfig, nj: int, d: int, cma_std: float) -> Optimizer:
     if name == "ga":
         return ga_optimizer(c, nj, d)
     if name == "cma":

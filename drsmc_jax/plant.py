@@ -25,8 +25,6 @@ from drsmc_jax import chain, linalg
 DEFAULT_MJCF = pathlib.Path(__file__).parent / "assets" / "elfin5.xml"
 
 # Sec. 4.1: identified friction and rated torques of the 6-DOF arm.
-PAPER_FC1 = (5.6665, 2.951, 2.7750, 2.9656, 1.4458, 1.5185)
-PAPER_FC2 = (10.4242, 13.1298, 9.6565, 3.5454, 2.4864, 2.0506)
 PAPER_RATED_TORQUE = (85.0, 85.0, 40.0, 40.0, 10.0, 10.0)
 FRICTION_MODES = ("smooth", "sign", "none")
 BACKENDS = ("mjx", "fused", "auto")
@@ -68,13 +66,13 @@ class Arm:
 def load_arm(
     path: str | pathlib.Path | None = None,
     *,
-    dt: float = 0.001,
-    n_substeps: int = 1,
-    fc1=PAPER_FC1,
-    fc2=PAPER_FC2,
+    dt: float,
+    n_substeps: int,
+    fc1,
+    fc2,
+    friction: str,
+    v_eps: float,
     rated_torque=None,
-    friction: str = "smooth",
-    v_eps: float = 1e-3,
     n_joints: int | None = None,
 ) -> Arm:
     """Load an arm from MJCF (default: the shipped Elfin5).
@@ -124,18 +122,6 @@ def load_arm(
         mj_model=m, mjx_model=mjx.put_model(m), joint_names=names, rated_torque=rated,
         fc1=fc1, fc2=fc2, dt=float(dt), n_substeps=int(n_substeps), friction=friction,
         v_eps=float(v_eps), path=str(p))
-
-
-def friction_torque(arm_or_mode, fc1, fc2, qvel, v_eps: float = 1e-3):
-    """Eq. 28: tau_f = fc1 sgn(dq) + fc2 dq, with sgn exact or tanh(dq/v_eps).
-
-    `arm_or_mode` is an Arm (its friction mode) or a mode string.
-    """
-    mode = arm_or_mode.friction if isinstance(arm_or_mode, Arm) else arm_or_mode
-    if mode == "none":
-        return jnp.zeros_like(qvel)
-    sgn = jnp.sign(qvel) if mode == "sign" else jnp.tanh(qvel / v_eps)
-    return fc1 * sgn + fc2 * qvel
 
 
 def _coulomb(arm: Arm, qvel):
@@ -232,26 +218,3 @@ def physics_step(arm: Arm, state: PlantState, tau, mjx_model: mjx.Model | None =
     if arm.n_substeps == 1:
         return substep(state, None)[0]
     return jax.lax.scan(substep, state, None, length=arm.n_substeps)[0]
-
-
-def c_physics_step(arm: Arm, data: mujoco.MjData, tau: np.ndarray, model: mujoco.MjModel | None = None) -> None:
-    """The same step on MuJoCo's C engine (reference for tests), in place."""
-    m = arm.mj_model if model is None else model
-    base = m.dof_damping.copy()
-    try:
-        for _ in range(arm.n_substeps):
-            v = data.qvel.copy()
-            fc1 = arm.fc1 if arm.fs is None else arm.fc1 + arm.fs * np.exp(-(v / arm.vs) ** 2)
-            if arm.friction == "none":
-                f, slope = np.zeros_like(v), np.zeros_like(v)
-            elif arm.friction == "sign":
-                f, slope = fc1 * np.sign(v), np.zeros_like(v)
-            else:
-                th = np.tanh(v / arm.v_eps)
-                f, slope = fc1 * th, fc1 / arm.v_eps * (1 - th * th)
-            if arm.friction == "smooth":
-                m.dof_damping[:] = base + slope
-            data.qfrc_applied[:] = tau - f + slope * v
-            mujoco.mj_step(m, data)
-    finally:
-        m.dof_damping[:] = base

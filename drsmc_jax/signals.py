@@ -76,8 +76,9 @@ def reference_derivatives(ref: Reference, t) -> tuple[jax.Array, jax.Array]:
     return ref.amp * d, ref.amp * dd
 
 
-def make_reference(nj: int, form: str = "square", amp_deg=15.0, freq=0.5, phase=0.0,
-                   t0=0.0, offset_deg=0.0, ff=False) -> Reference:
+def make_reference(nj: int, form: str, *, amp_deg, freq, phase, t0, offset_deg, ff: bool) -> Reference:
+    """One reference for all joints (per-joint values or one for all); the config's
+    [scenario_defaults] say what a scenario leaves out."""
     if form not in FORMS:
         raise ValueError(f"reference form must be one of {sorted(FORMS)}, got {form!r}")
     b = lambda v: jnp.broadcast_to(jnp.asarray(v, dtype=jnp.zeros(0).dtype), (nj,))
@@ -85,18 +86,7 @@ def make_reference(nj: int, form: str = "square", amp_deg=15.0, freq=0.5, phase=
                      t0=b(t0), form=jnp.full((nj,), FORMS[form], dtype=jnp.int32), ff=b(1.0 if ff else 0.0))
 
 
-def square_reference(nj: int, amp_deg=15.0, period=2.0, t0=0.0) -> Reference:
-    """Sec. 4.1: all joints step by amp_deg (> 10 deg) at once, back after period/2."""
-    return make_reference(nj, "square", amp_deg=amp_deg, freq=1.0 / period, t0=t0)
-
-
-def sine_reference(nj: int, amp_deg=11.46, freq=1.0) -> Reference:
-    """Sec. 4.1 disturbance case: 11.46 deg (0.2 rad) at 1 Hz."""
-    return make_reference(nj, "sine", amp_deg=amp_deg, freq=freq)
-
-
-def random_references(key, n: int, nj: int, amp_deg=(10.0, 25.0), freq=(0.25, 1.5),
-                      forms=("square", "sine", "triangle", "smooth_step")) -> Reference:
+def random_references(key, n: int, nj: int, amp_deg, freq, forms) -> Reference:
     """n training references with varied amplitude, sign, frequency and form (end of Sec. 3.1).
     Each scenario uses one form for all joints."""
     k1, k2, k3, k4, k5 = jax.random.split(key, 5)
@@ -133,8 +123,7 @@ def disturbance_value(dist: Disturbance, t) -> jax.Array:
     return jnp.where(on, eq29 + dist.const + ms, 0.0)
 
 
-def make_disturbance(nj: int, *, tq=0.0, freq=4.0, t1=0.5, const=0.0, ms_amp=None, ms_freq=None,
-                     ms_phase=None) -> Disturbance:
+def make_disturbance(nj: int, *, tq, freq, t1, const, ms_amp=None, ms_freq=None, ms_phase=None) -> Disturbance:
     dtype = jnp.zeros(0).dtype
     b = lambda v: jnp.broadcast_to(jnp.asarray(v, dtype), (nj,))
     if ms_amp is None:
@@ -146,33 +135,5 @@ def make_disturbance(nj: int, *, tq=0.0, freq=4.0, t1=0.5, const=0.0, ms_amp=Non
                        ms_amp=bk(ms_amp), ms_freq=bk(ms_freq), ms_phase=bk(ms_phase))
 
 
-def paper_disturbance(rated_torque, fraction=0.25, freq=4.0, t1=0.5) -> Disturbance:
-    """Eq. 29 with Tq_i = fraction * rated torque (Sec. 4.2: 25%, 4 Hz, t1 = 0.5 s)."""
-    rated = np.asarray(rated_torque, float)
-    return make_disturbance(rated.size, tq=fraction * rated, freq=freq, t1=t1)
-
-
 def no_disturbance(nj: int) -> Disturbance:
-    return make_disturbance(nj, tq=0.0, t1=0.0)
-
-
-# ---------------------------------------------------------------- sensor
-class SensorState(NamedTuple):
-    buffer: jax.Array  # (delay, nj) past true angles, oldest first
-    key: jax.Array  # PRNG key for the noise
-
-
-def sensor_init(q0, delay_steps: int, key) -> SensorState:
-    return SensorState(buffer=jnp.broadcast_to(q0, (delay_steps,) + q0.shape), key=key)
-
-
-def sensor_read(state: SensorState, q_true, noise_std, step) -> tuple[jax.Array, SensorState]:
-    """Measured angle: q_true delayed by `delay_steps` control steps, plus white
-    Gaussian noise of std `noise_std` [rad], drawn from fold_in(key, step)."""
-    if state.buffer.shape[0] == 0:
-        q_del, buf = q_true, state.buffer
-    else:
-        q_del = state.buffer[0]
-        buf = jnp.concatenate([state.buffer[1:], q_true[None]], axis=0)
-    noise = noise_std * jax.random.normal(jax.random.fold_in(state.key, step), q_true.shape, q_true.dtype)
-    return q_del + noise, SensorState(buf, state.key)
+    return make_disturbance(nj, tq=0.0, freq=0.0, t1=0.0, const=0.0)

@@ -1,7 +1,11 @@
 """Plain NumPy loop references written from the paper's equations (scalar, per joint)."""
 import math
 
+import jax.numpy as jnp
+import mujoco
 import numpy as np
+
+from drsmc_jax import signals
 
 
 def sgn(x):
@@ -180,3 +184,68 @@ BRANCHED_MJCF = """<mujoco><worldbody>
     <body pos="1 0 0"><joint type="hinge"/><geom size=".1" mass="1"/></body>
     <body pos="0 1 0"><joint type="hinge"/><geom size=".1" mass="1"/></body>
   </body></worldbody></mujoco>"""
+
+
+# ---------------------------------------------------------------- test-only helpers
+# the paper's presets and Eq. 28 on its own, and MuJoCo's C engine stepped the way the
+# project's plant steps (the reference the plant is tested against)
+def square_reference(nj: int, amp_deg=15.0, period=2.0, t0=0.0):
+    """Sec. 4.1: all joints step by amp_deg (> 10 deg) at once, back after period/2."""
+    return signals.make_reference(nj, "square", amp_deg=amp_deg, freq=1.0 / period, t0=t0, phase=0.0,
+                                  offset_deg=0.0, ff=False)
+
+
+def sine_reference(nj: int, amp_deg=11.46, freq=1.0):
+    """Sec. 4.1 disturbance case: 11.46 deg (0.2 rad) at 1 Hz."""
+    return signals.make_reference(nj, "sine", amp_deg=amp_deg, freq=freq, t0=0.0, phase=0.0, offset_deg=0.0,
+                                  ff=False)
+
+
+def paper_disturbance(rated_torque, fraction=0.25, freq=4.0, t1=0.5):
+    """Eq. 29 with Tq_i = fraction * rated torque (Sec. 4.2: 25%, 4 Hz, t1 = 0.5 s)."""
+    rated = np.asarray(rated_torque, float)
+    return signals.make_disturbance(rated.size, tq=fraction * rated, freq=freq, t1=t1, const=0.0)
+
+
+def friction_torque(arm_or_mode, fc1, fc2, qvel, v_eps: float = 1e-3):
+    """Eq. 28: tau_f = fc1 sgn(dq) + fc2 dq, with sgn exact or tanh(dq/v_eps).
+
+    `arm_or_mode` is an Arm (its friction mode) or a mode string.
+    """
+    mode = arm_or_mode.friction if not isinstance(arm_or_mode, str) else arm_or_mode
+    if mode == "none":
+        return jnp.zeros_like(qvel)
+    sgn = jnp.sign(qvel) if mode == "sign" else jnp.tanh(qvel / v_eps)
+    return fc1 * sgn + fc2 * qvel
+
+
+def c_physics_step(arm, data: mujoco.MjData, tau: np.ndarray, model: mujoco.MjModel | None = None) -> None:
+    """The same step on MuJoCo's C engine (reference for tests), in place."""
+    m = arm.mj_model if model is None else model
+    base = m.dof_damping.copy()
+    try:
+        for _ in range(arm.n_substeps):
+            v = data.qvel.copy()
+            fc1 = arm.fc1 if arm.fs is None else arm.fc1 + arm.fs * np.exp(-(v / arm.vs) ** 2)
+            if arm.friction == "none":
+                f, slope = np.zeros_like(v), np.zeros_like(v)
+            elif arm.friction == "sign":
+                f, slope = fc1 * np.sign(v), np.zeros_like(v)
+            else:
+                th = np.tanh(v / arm.v_eps)
+                f, slope = fc1 * th, fc1 / arm.v_eps * (1 - th * th)
+            if arm.friction == "smooth":
+                m.dof_damping[:] = base + slope
+            data.qfrc_applied[:] = tau - f + slope * v
+            mujoco.mj_step(m, data)
+    finally:
+        m.dof_damping[:] = base
+
+
+def load_arm(path=None, **kw):
+    """plant.load_arm with the [arm] settings of configs/default.toml, `kw` over them."""
+    from drsmc_jax import config as cfglib, plant
+    a = cfglib.load_config()["arm"]
+    base = dict(dt=float(a["dt"]), n_substeps=int(a["n_substeps"]), fc1=a["fc1"], fc2=a["fc2"],
+                friction=a["friction"], v_eps=float(a["v_eps"]))
+    return plant.load_arm(path, **{**base, **kw})

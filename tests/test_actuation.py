@@ -37,7 +37,8 @@ def test_twin_actuator_matches_numpy(arm, rng):
 
 def test_twin_plant_matches_c_with_stribeck(arm, rng):
     import mujoco
-    from drsmc_jax.plant import PlantState, c_physics_step, physics_step
+    from drsmc_jax.plant import PlantState, physics_step
+    from tests.refs import c_physics_step
     tw = twin_arm(arm)
     assert tw.mj_model.body_mass[-1] > arm.mj_model.body_mass[-1]
     q0 = rng.uniform(-1, 1, arm.nj)

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 from drsmc_jax import config as cfglib
-from drsmc_jax import controllers, robust, tuning
+from drsmc_jax import controllers, robust, tune
 from drsmc_jax.loop import make_rollout
-from drsmc_jax.plant import PlantState, c_physics_step, load_arm, physics_step, resolve_backend
+from drsmc_jax.plant import PlantState, physics_step, resolve_backend
 from tests import refs
+from tests.refs import c_physics_step
 
 CONTROLLERS = ("pid", "ladrc", "smc", "drsmc")
 
@@ -47,7 +48,7 @@ def test_closed_loop_fused_equals_mjx_over_2s(arms, cfg, name):
     out = {}
     for b, a in arms.items():
         c = controllers.make(name, a)
-        run = jax.jit(make_rollout(a, c, 2000, record=("q", "tau")))
+        run = jax.jit(make_rollout(a, c, 2000, sensor=cfglib.sensor_from_config(cfg), record=("q", "tau")))
         out[b] = run(cfglib.default_gains(cfg, c, a.nj, a), sc)
     dq = np.max(np.abs(np.asarray(out["fused"].q) - np.asarray(out["mjx"].q)))
     assert dq < 1e-8, f"{name}: fused and MJX loops differ by {dq:.3g} rad"
@@ -65,7 +66,7 @@ def test_perturbed_plant_and_gradient_agree(arms, cfg):
     for b, a in arms.items():
         c = controllers.make("pid", a)
         p = cfglib.default_gains(cfg, c, a.nj, a)
-        run = robust.make_plant_rollout(a, c, 300, record=("q",))
+        run = robust.make_plant_rollout(a, c, 300, sensor=cfglib.sensor_from_config(cfg), record=("q",))
         loss = lambda kp: jnp.sum(run(p._replace(kp=kp), sc, heavy).q[-1] ** 2)  # noqa: E731
         jrun = jax.jit(run)
         res[b] = (np.asarray(jrun(p, sc, heavy).q), np.asarray(jax.jit(jax.grad(loss))(p.kp)),
@@ -78,8 +79,8 @@ def test_perturbed_plant_and_gradient_agree(arms, cfg):
 def test_ga_makes_the_same_choices_on_both_backends(arms):
     from tests.test_tuning import TINY
     cfg = cfglib.load_config(overrides=TINY + ["tune.generations=3"])
-    s = tuning.settings_from_config(cfg)
-    res = {b: tuning.run_search(tuning.law_stage(a, cfg, "pid", s), s, nj=a.nj, progress=False)
+    s = tune.settings_from_config(cfg)
+    res = {b: tune.run_search(tune.law_stage(a, cfg, "pid", s), s, nj=a.nj, progress=False)
            for b, a in arms.items()}
     np.testing.assert_array_equal(res["fused"].genes, res["mjx"].genes)
     np.testing.assert_allclose(res["fused"].fitness, res["mjx"].fitness, rtol=1e-9)
@@ -93,6 +94,6 @@ def test_backend_choice_and_refusal(arm):
         resolve_backend(other, "fused")
     with pytest.raises(ValueError, match="backend must be one of"):
         resolve_backend(arm, "cuda")
-    assert resolve_backend(load_arm(), "auto").backend == "fused"
+    assert resolve_backend(refs.load_arm(), "auto").backend == "fused"
     with pytest.raises(cfglib.ConfigError, match="tune.backend"):
         cfglib.load_config(overrides=["tune.backend=gpu"])

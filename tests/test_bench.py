@@ -3,17 +3,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from drsmc_jax import config as cfglib
 from drsmc_jax import signals
+from tests import refs
 from drsmc_jax.loop import Scenario, make_rollout
 from train import bench
 
 
 def test_unroll_gives_the_same_trace(arm, pid, pid_gains, cfg):
     q0 = jnp.asarray(np.deg2rad(np.asarray(cfg["arm"]["q0_deg"])), jnp.zeros(0).dtype)
-    ref = signals.square_reference(arm.nj, amp_deg=15.0, period=0.05)
+    ref = refs.square_reference(arm.nj, amp_deg=15.0, period=0.05)
     sc = Scenario(ref._replace(offset=ref.offset + q0), signals.no_disturbance(arm.nj), jax.random.PRNGKey(0), q0)
-    a = jax.jit(make_rollout(arm, pid, 40, record=("q", "tau")))(pid_gains, sc)
-    b = jax.jit(make_rollout(arm, pid, 40, record=("q", "tau"), unroll=4))(pid_gains, sc)
+    a = jax.jit(make_rollout(arm, pid, 40, sensor=cfglib.sensor_from_config(cfg), record=("q", "tau")))(pid_gains, sc)
+    b = jax.jit(make_rollout(arm, pid, 40, sensor=cfglib.sensor_from_config(cfg), record=("q", "tau"), unroll=4))(pid_gains, sc)
     np.testing.assert_allclose(np.asarray(a.q), np.asarray(b.q), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(a.tau), np.asarray(b.tau), rtol=1e-4, atol=1e-4)
     assert bool(a.diverged) == bool(b.diverged)

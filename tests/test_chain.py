@@ -46,7 +46,7 @@ def test_drsmc_with_chain_nominal_gives_the_same_closed_loop(arm, cfg):
     out = []
     for method in ("mjx", "chain"):
         c = controllers.make("drsmc", arm, nominal_method=method)
-        run = jax.jit(make_rollout(arm, c, 120, record=("q", "tau_cmd")))
+        run = jax.jit(make_rollout(arm, c, 120, sensor=cfglib.sensor_from_config(cfg), record=("q", "tau_cmd")))
         out.append(run(cfglib.default_gains(cfg, c, arm.nj, arm), sc))
     np.testing.assert_allclose(np.asarray(out[0].tau_cmd), np.asarray(out[1].tau_cmd), rtol=0, atol=1e-8)
     np.testing.assert_allclose(np.asarray(out[0].q), np.asarray(out[1].q), rtol=0, atol=1e-12)

@@ -6,6 +6,14 @@ import pytest
 
 from drsmc_jax import ga
 
+# these tests' own GA settings (what a config's [tune] would give)
+BASE = dict(population=32, islands=2, elite=1, crossover_fraction=0.8, migration_fraction=0.2, migration_interval=5,
+            tournament=2, mutation_scale=0.15, mutation_shrink=0.9, generations=30)
+
+
+def _cfg(**kw):
+    return ga.GAConfig(**{**BASE, **kw})
+
 
 def _run(fit_fn, space, c, nj, seeds=()):
     step = jax.jit(lambda k, g, f, i: ga.ga_step(k, g, f, i, c))
@@ -32,7 +40,7 @@ def test_ga_reaches_quadratic_optimum_per_joint():
         # log-scaled parameter scored in log space
         return (jnp.sum(scale * (v - opt) ** 2, -1) + (jnp.log(v[..., 2]) - np.log(opt[:, 2])) ** 2)
 
-    c = ga.GAConfig(population=64, islands=4, elite=1, generations=150, migration_interval=10)
+    c = _cfg(population=64, islands=4, elite=1, generations=150, migration_interval=10)
     g, hist = _run(fit, space, c, nj)
     best, bf = ga.best_of(g, fit(g))
     v = np.asarray(space.decode(best))
@@ -52,7 +60,7 @@ def test_infeasible_and_nan_rank_last_and_do_not_spread():
         f = jnp.where(v[..., 0] > 0.7, jnp.inf, f)  # infeasible region
         return jnp.where(v[..., 1] > 0.9, jnp.nan, f)  # "diverged" region
 
-    c = ga.GAConfig(population=32, islands=2, elite=1, generations=30, migration_interval=5)
+    c = _cfg(population=32, islands=2, elite=1, generations=30, migration_interval=5)
     g, hist = _run(fit, space, c, nj)
     assert np.all(np.isfinite(hist))
     f = np.asarray(fit(g))
@@ -71,12 +79,12 @@ def test_seeds_elitism_and_space_roundtrip():
     np.testing.assert_allclose(np.asarray(pop[0]), g, rtol=1e-6)
     # the seed is best: with elitism it survives unchanged
     fit = jnp.where(jnp.arange(8)[:, None] == 0, 0.0, 1.0) * jnp.ones((8, nj))
-    nxt = ga.ga_step(jax.random.PRNGKey(1), pop, fit, 0, ga.GAConfig(population=8, islands=1, elite=1, generations=5))
+    nxt = ga.ga_step(jax.random.PRNGKey(1), pop, fit, 0, _cfg(population=8, islands=1, elite=1, generations=5))
     np.testing.assert_allclose(np.asarray(nxt[0]), g, rtol=1e-6)
 
 
 def test_bad_ga_settings_are_named():
     with pytest.raises(ValueError, match="population 30 must be a multiple of islands 4"):
-        ga.check_config(ga.GAConfig(population=30, islands=4))
+        ga.check_config(_cfg(population=30, islands=4))
     with pytest.raises(ValueError, match=r"bad bounds for \['x'\]"):
         ga.make_space({"x": {"lo": 0.0, "hi": 1.0, "log": True}}, 2)

@@ -5,9 +5,10 @@ import mujoco
 import numpy as np
 import pytest
 
+from drsmc_jax import config as cfglib
 from drsmc_jax import signals
 from drsmc_jax.loop import ALL_FIELDS, Scenario, SensorConfig, make_rollout, stack_scenarios
-from drsmc_jax.plant import c_physics_step
+from tests.refs import c_physics_step, square_reference
 from tests.test_pid import np_pid
 
 T = 300
@@ -20,9 +21,9 @@ def batched(arm, pid):
 
 
 def _scenario(arm, q0, amp=15.0, tq=0.0, seed=0):
-    ref = signals.square_reference(arm.nj, amp_deg=amp, period=2.0)
+    ref = square_reference(arm.nj, amp_deg=amp, period=2.0)
     ref = ref._replace(offset=ref.offset + q0)
-    dist = signals.make_disturbance(arm.nj, tq=tq * arm.rated_torque, freq=4.0, t1=0.1)
+    dist = signals.make_disturbance(arm.nj, tq=tq * arm.rated_torque, freq=4.0, t1=0.1, const=0.0)
     return Scenario(ref, dist, jax.random.PRNGKey(seed), jnp.asarray(q0))
 
 
@@ -83,7 +84,7 @@ def test_records_and_divergence_is_isolated(arm, pid, pid_gains, batched, cfg):
 
 def test_noise_seed_and_float32(arm, pid, pid_gains, cfg):
     q0 = np.deg2rad(np.asarray(cfg["arm"]["q0_deg"]))
-    run = jax.jit(jax.vmap(make_rollout(arm, pid, 50, record=("q", "q_meas")), in_axes=(None, 0)))
+    run = jax.jit(jax.vmap(make_rollout(arm, pid, 50, sensor=cfglib.sensor_from_config(cfg), record=("q", "q_meas")), in_axes=(None, 0)))
     scs = stack_scenarios([_scenario(arm, q0, seed=s) for s in (0, 0, 1)])
     tr = run(pid_gains, scs)
     n = np.asarray(tr.q_meas[:, 1:] - tr.q[:, :-1])

@@ -97,8 +97,14 @@ def test_iae_ise_chattering(rng):
 
 
 # ------------------------------------------------------------ error conventions (evaluate)
-SQUARE = {"form": "square", "freq": 0.5, "t0": 0.0, "dist_tq_frac": 0.0}
-DIST = {"form": "sine", "freq": 1.0, "t0": 0.0, "dist_tq_frac": 0.25, "dist_freq": 4.0, "dist_t1": 0.5}
+def _spec(**kw):
+    from drsmc_jax import config as cfglib
+    from drsmc_jax.scenario import ScenarioSpec
+    return ScenarioSpec.parse("test", {"horizon_s": 1.0, **kw}, cfglib.load_config()["scenario_defaults"])
+
+
+SQUARE = _spec(form="square", freq=0.5, t0=0.0, dist_tq_frac=0.0)
+DIST = _spec(form="sine", freq=1.0, t0=0.0, dist_tq_frac=0.25, dist_freq=4.0, dist_t1=0.5)
 
 
 def _trace(q, q_ref, q_meas, q_law, tau):
@@ -140,8 +146,8 @@ def test_paper_convention_is_law_reference_against_measured_angle(rng):
     q_meas = np.concatenate([q[:1], q[:-1]]) + 1e-5 * rng.normal(size=q.shape)  # 1-step delay + noise
     tr = _trace(q, q_ref, q_meas, q_law, tau)
     e1, e = q_law - q_meas, q_ref - q
-    paper = evaluate.scenario_metrics(tr, SQUARE | {"dist_tq_frac": 0.25, "dist_t1": 0.5}, DT, "paper")
-    raw = evaluate.scenario_metrics(tr, SQUARE | {"dist_tq_frac": 0.25, "dist_t1": 0.5}, DT, "raw")
+    paper = evaluate.scenario_metrics(tr, SQUARE.replace(dist_tq_frac=0.25, dist_t1=0.5), DT, "paper")
+    raw = evaluate.scenario_metrics(tr, SQUARE.replace(dist_tq_frac=0.25, dist_t1=0.5), DT, "raw")
     np.testing.assert_allclose(paper["iae"], metrics.iae(e1, DT), rtol=1e-12)
     np.testing.assert_allclose(paper["ise"], metrics.ise(e1, DT), rtol=1e-12)
     np.testing.assert_allclose(raw["iae"], metrics.iae(e, DT), rtol=1e-12)
@@ -172,7 +178,7 @@ def test_convention_names_and_missing_fields_are_refused(rng):
     with pytest.raises(ValueError, match="unknown error convention"):
         evaluate.format_joint_table(m, [f"j{i}" for i in range(6)], "both")
     # tables say which convention they show; no header runs into the next
-    m = evaluate.scenario_metrics(tr, SQUARE | {"dist_tq_frac": 0.25, "dist_t1": 0.5}, DT)
+    m = evaluate.scenario_metrics(tr, SQUARE.replace(dist_tq_frac=0.25, dist_t1=0.5), DT)
     txt = evaluate.format_joint_table(m, [f"elfin_joint{i + 1}" for i in range(6)], "raw")
     assert txt.splitlines()[0] == evaluate.CONVENTION_TITLES["raw"] == "errors: raw (q_d - true q)"
     head = txt.splitlines()[1]
@@ -193,7 +199,7 @@ def test_rollout_pid_without_sensor_noise_or_delay_gives_equal_conventions(cfg, 
                               record=("q", "q_ref", "q_meas", "q_law", "tau")))(pid_gains, sc)
     np.testing.assert_array_equal(tr.q_law, tr.q_ref)
     np.testing.assert_array_equal(tr.q_meas, tr.q)
-    both = evaluate.both_conventions(tr, {"form": "square", "freq": 0.5}, arm.dt)
+    both = evaluate.both_conventions(tr, _spec(form="square", freq=0.5), arm.dt)
     for k in both["raw"]:
         np.testing.assert_allclose(both["paper"][k], both["raw"][k], rtol=1e-12, atol=1e-15, err_msg=k)
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from drsmc_jax import config as cfglib
-from drsmc_jax import ga, optim, tuning
+from drsmc_jax import ga, optim, tune
 
 from tests.test_tuning import ESO_BUDGET
 
@@ -38,7 +38,7 @@ def test_each_optimiser_finds_each_joints_optimum(name, tol):
 
 
 def test_cma_puts_the_start_in_its_first_population_and_ranks_inf_last():
-    o = optim.make("cma", C, 2, 3)
+    o = optim.make("cma", C, 2, 3, cma_std=0.2)
     seed = np.array([[[0.1, 0.2, 0.3], [0.4, 0.5, 0.6]]])
     st = o.init(jax.random.PRNGKey(0), seed)
     np.testing.assert_allclose(st["genes"][0], seed[0], rtol=1e-6)
@@ -61,21 +61,21 @@ def test_state_round_trips_through_its_leaves():
 
 def test_bad_optimizer_name_is_a_config_error():
     with pytest.raises(cfglib.ConfigError, match="tune.optimizer"):
-        tuning.settings_from_config(cfglib.load_config(overrides=["tune.optimizer=adam"]))
+        tune.settings_from_config(cfglib.load_config(overrides=["tune.optimizer=adam"]))
     with pytest.raises(cfglib.ConfigError, match="tune.cma_std"):
-        tuning.settings_from_config(cfglib.load_config(overrides=["tune.cma_std=3"]))
+        tune.settings_from_config(cfglib.load_config(overrides=["tune.cma_std=3"]))
 
 
 def test_cma_through_a_stage_resumes_to_the_same_result_and_refuses_a_switch(tmp_path, arm):
     cfg = cfglib.load_config(overrides=ESO_BUDGET + ["tune.optimizer=cma"])
-    s = tuning.settings_from_config(cfg)
-    st = tuning.eso_stage(arm, cfg, "ladrc", s)
+    s = tune.settings_from_config(cfg)
+    st = tune.eso_stage(arm, cfg, "ladrc", s)
     d = len(st.space.names)
-    start = tuning.encode(st.space, st.base)[None]
-    full = tuning.run_search(st, s, nj=arm.nj, seeds=start, progress=False)
+    start = tune.encode(st.space, st.base)[None]
+    full = tune.run_search(st, s, nj=arm.nj, seeds=start, progress=False)
     ck = tmp_path / "cma.ckpt.npz"
-    tuning.run_search(st, s, nj=arm.nj, seeds=start, ckpt=ck, progress=False, stop_after=3)
-    res = tuning.run_search(st, s, nj=arm.nj, seeds=start, ckpt=ck, resume=True, progress=False)
+    tune.run_search(st, s, nj=arm.nj, seeds=start, ckpt=ck, progress=False, stop_after=3)
+    res = tune.run_search(st, s, nj=arm.nj, seeds=start, ckpt=ck, resume=True, progress=False)
     np.testing.assert_array_equal(res.genes, full.genes)
     np.testing.assert_array_equal(res.history, full.history)
     assert full.genes.shape == (s.ga.population, arm.nj, d)
@@ -84,5 +84,5 @@ def test_cma_through_a_stage_resumes_to_the_same_result_and_refuses_a_switch(tmp
     J0 = np.asarray(st.fitness(jnp.asarray(start), k_sc))[0]
     assert np.all(full.history[0] <= J0 * (1 + 1e-6))
     with pytest.raises(ValueError, match="optimizer: 'cma' -> 'ga'"):
-        tuning.run_search(st, dataclasses.replace(s, optimizer="ga"), nj=arm.nj, seeds=start, ckpt=ck,
+        tune.run_search(st, dataclasses.replace(s, optimizer="ga"), nj=arm.nj, seeds=start, ckpt=ck,
                           resume=True, progress=False)

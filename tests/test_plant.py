@@ -5,9 +5,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from drsmc_jax import load_arm
 from drsmc_jax.nominal import make_nominal, perturbed_model
-from drsmc_jax.plant import PAPER_RATED_TORQUE, PlantState, c_physics_step, friction_torque, physics_step
+from drsmc_jax.plant import PAPER_RATED_TORQUE, PlantState, physics_step
+from tests import refs
+from tests.refs import c_physics_step, friction_torque
 
 STEPS = 1000  # 1 s at 1 kHz
 
@@ -39,7 +40,7 @@ def _c_traj(arm, q0, taus):
 
 @pytest.mark.parametrize("friction,substeps", [("smooth", 1), ("sign", 2)])
 def test_mjx_matches_mujoco_c_trajectory(friction, substeps, rng):
-    arm = load_arm(friction=friction, n_substeps=substeps)
+    arm = refs.load_arm(friction=friction, n_substeps=substeps)
     q0 = rng.uniform(-1, 1, arm.nj)
     taus = _torques(arm, rng)
     q, dq = _mjx_traj(arm, jnp.asarray(q0), jnp.asarray(taus))
@@ -101,7 +102,7 @@ def test_friction_matches_eq28(arm, rng):
 
 def test_smooth_friction_holds_the_arm_still(rng):
     """Static friction larger than the applied torque: the joint must (nearly) stick."""
-    arm = load_arm(friction="smooth")
+    arm = refs.load_arm(friction="smooth")
     q0 = jnp.zeros(arm.nj)
     tau = jnp.asarray(0.5 * arm.fc1)  # below Coulomb level, upright arm: ~no gravity
     taus = jnp.broadcast_to(tau, (STEPS, arm.nj))
@@ -111,20 +112,20 @@ def test_smooth_friction_holds_the_arm_still(rng):
 
 
 def test_rated_torques_and_default_model():
-    arm = load_arm()
+    arm = refs.load_arm()
     assert arm.nj == 6
     np.testing.assert_allclose(arm.rated_torque, PAPER_RATED_TORQUE)
     assert arm.mj_model.opt.timestep == pytest.approx(0.001)
-    assert load_arm(n_substeps=4).mj_model.opt.timestep == pytest.approx(0.00025)
+    assert refs.load_arm(n_substeps=4).mj_model.opt.timestep == pytest.approx(0.00025)
 
 
 def test_bad_model_path_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="arm model not found: '.*nope.xml'"):
-        load_arm(tmp_path / "nope.xml")
+        refs.load_arm(tmp_path / "nope.xml")
     bad = tmp_path / "bad.xml"
     bad.write_text("<mujoco><worldbody><body></mujoco>")
     with pytest.raises(ValueError, match="could not load arm model '.*bad.xml'"):
-        load_arm(bad)
+        refs.load_arm(bad)
 
 
 def test_user_mjcf_and_joint_count_mismatch(tmp_path):
@@ -133,9 +134,9 @@ def test_user_mjcf_and_joint_count_mismatch(tmp_path):
       <body><joint name="a" axis="0 0 1"/><geom type="capsule" size="0.05" fromto="0 0 0 0.3 0 0" mass="1"/>
         <body pos="0.3 0 0"><joint name="b" axis="0 1 0"/><geom type="capsule" size="0.05" fromto="0 0 0 0.3 0 0" mass="1"/></body>
       </body></worldbody></mujoco>""")
-    arm = load_arm(two, fc1=0.1, fc2=0.2, rated_torque=5.0)
+    arm = refs.load_arm(two, fc1=0.1, fc2=0.2, rated_torque=5.0)
     assert arm.joint_names == ("a", "b") and arm.nj == 2
     with pytest.raises(ValueError, match="has 2 joints but 6 were expected"):
-        load_arm(two, fc1=0.1, fc2=0.2, n_joints=6)
+        refs.load_arm(two, fc1=0.1, fc2=0.2, n_joints=6)
     with pytest.raises(ValueError, match="fc1 has 6 values but the arm has 2 joints"):
-        load_arm(two)
+        refs.load_arm(two)

@@ -20,14 +20,14 @@ def test_one_compiled_rollout_covers_perturbed_plants_and_the_twin(arm, cfg, pid
     base = robust.plant_params(arm)
     tw = twin_arm(arm)
     plants = robust.stack([robust.perturb(base, 1.1, 0.7), robust.plant_params(tw), base])
-    run = jax.jit(jax.vmap(robust.make_plant_rollout(arm, pid, T, record=("q", "dq")), in_axes=(None, None, 0)))
+    run = jax.jit(jax.vmap(robust.make_plant_rollout(arm, pid, T, sensor=cfglib.sensor_from_config(cfg), record=("q", "dq")), in_axes=(None, None, 0)))
     tr = run(pid_gains, sc, plants)
     # the same three plants, each its own Arm and its own compiled rollout
     m = perturbed_model(arm, 1.1, 1.1)
     m.dof_damping[:] = arm.fc2 * 0.7
     heavy = dataclasses.replace(arm, mj_model=m, mjx_model=mjx.put_model(m), fc1=arm.fc1 * 0.7, fc2=arm.fc2 * 0.7)
     for i, a in enumerate((heavy, tw, arm)):
-        ref = jax.jit(make_rollout(a, pid, T, record=("q", "dq")))(pid_gains, sc)
+        ref = jax.jit(make_rollout(a, pid, T, sensor=cfglib.sensor_from_config(cfg), record=("q", "dq")))(pid_gains, sc)
         np.testing.assert_allclose(np.asarray(tr.q[i]), np.asarray(ref.q), rtol=0, atol=1e-10)
         np.testing.assert_allclose(np.asarray(tr.dq[i]), np.asarray(ref.dq), rtol=0, atol=1e-8)
     # the perturbations matter: a heavier, less damped arm tracks differently

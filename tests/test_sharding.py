@@ -2,7 +2,7 @@
 
 Run in float64: there the scores agree to round-off and the GA's choices are
 identical. (In float32 the max-type objectives magnify 1-ulp differences of
-XLA's per-device code; see tuning.run_search.)"""
+XLA's per-device code; see tune.run_search.)"""
 import os
 import subprocess
 import sys
@@ -16,22 +16,22 @@ def test_sharded_ga_equals_unsharded(tmp_path):
         import drsmc_jax, jax, numpy as np
         jax.config.update("jax_enable_x64", True)
         assert jax.device_count() == 4, jax.devices()
-        from drsmc_jax import config as cfglib, tuning
+        from drsmc_jax import config as cfglib, tune
         cfg = cfglib.load_config(overrides=["tune.population=8", "tune.islands=2", "tune.generations=3",
                                             "tune.horizon_s=0.2", "tune.n_scenarios=2", "tune.migration_interval=2",
                                             "tune.eval_chunk=2"])
         arm = cfglib.arm_from_config(cfg)
-        s = tuning.settings_from_config(cfg)
-        sh = tuning.population_sharding(8)
+        s = tune.settings_from_config(cfg)
+        sh = tune.population_sharding(8)
         assert sh is not None and len(sh.device_set) == 4
-        one = tuning.eso_stage(arm, cfg, "drsmc", s)
-        four = tuning.eso_stage(arm, cfg, "drsmc", s, sharding=sh)
-        a = tuning.run_search(four, s, nj=arm.nj, progress=False, sharding=sh)
-        b = tuning.run_search(one, s, nj=arm.nj, progress=False)
+        one = tune.eso_stage(arm, cfg, "drsmc", s)
+        four = tune.eso_stage(arm, cfg, "drsmc", s, sharding=sh)
+        a = tune.run_search(four, s, nj=arm.nj, progress=False, sharding=sh)
+        b = tune.run_search(one, s, nj=arm.nj, progress=False)
         np.testing.assert_array_equal(a.genes, b.genes)
         np.testing.assert_allclose(a.history, b.history, rtol=1e-8)
-        l1 = tuning.law_stage(arm, cfg, "pid", s)
-        l4 = tuning.law_stage(arm, cfg, "pid", s, sharding=sh)
+        l1 = tune.law_stage(arm, cfg, "pid", s)
+        l4 = tune.law_stage(arm, cfg, "pid", s, sharding=sh)
         g = jax.random.uniform(jax.random.PRNGKey(0), (8, arm.nj, len(l1.space.names)))
         f4 = l4.fitness(jax.device_put(g, sh), jax.random.PRNGKey(1))
         f1 = l1.fitness(g, jax.random.PRNGKey(1))

@@ -4,7 +4,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from drsmc_jax import signals
+from drsmc_jax import sensor, signals
+from tests import refs
 from drsmc_jax.signals import DEG
 
 
@@ -31,7 +32,8 @@ def np_reference(kind, amp, freq, t0, t):
 def test_reference_forms_match_numpy():
     t = np.arange(3000) * 1e-3
     for kind in ("square", "sine", "triangle", "smooth_step"):
-        ref = signals.make_reference(6, kind, amp_deg=np.linspace(10, 20, 6), freq=0.7, t0=0.13)
+        ref = signals.make_reference(6, kind, amp_deg=np.linspace(10, 20, 6), freq=0.7, t0=0.13, phase=0.0,
+                                     offset_deg=0.0, ff=False)
         got = np.asarray(jax.jit(jax.vmap(lambda tt: signals.reference_value(ref, tt)))(t))
         for j in range(6):
             want = np_reference(kind, (10 + 2 * j) * DEG, 0.7, 0.13, t)
@@ -39,15 +41,16 @@ def test_reference_forms_match_numpy():
 
 
 def test_paper_references():
-    sq = signals.square_reference(6)
+    sq = refs.square_reference(6)
     assert float(signals.reference_value(sq, 0.5)[0]) == np.float64(15 * DEG)
     assert float(signals.reference_value(sq, 1.5)[0]) == 0.0
-    s = signals.sine_reference(6)
+    s = refs.sine_reference(6)
     np.testing.assert_allclose(signals.reference_value(s, 0.25), 0.2, rtol=1e-3)  # 11.46 deg = 0.2 rad
 
 
 def test_random_references_vary():
-    r = signals.random_references(jax.random.PRNGKey(0), 64, 6)
+    r = signals.random_references(jax.random.PRNGKey(0), 64, 6, (10.0, 25.0), (0.25, 1.5),
+                                  ("square", "sine", "triangle", "smooth_step"))
     amps = np.abs(np.asarray(r.amp)) / DEG
     assert amps.min() >= 10 and amps.max() <= 25
     assert len(np.unique(np.asarray(r.form))) >= 3
@@ -70,7 +73,7 @@ def test_disturbance_eq29_and_extras():
             want = want + 0.5 * np.sin(2 * np.pi * 1.0 * tk + 0.1) + 0.2 * np.sin(2 * np.pi * 7.0 * tk)
         np.testing.assert_allclose(got[k], want, atol=1e-12)
     # Eq. 29 peaks at 2 Tq = 50% of rated torque
-    p = signals.paper_disturbance(rated)
+    p = refs.paper_disturbance(rated)
     peak = np.asarray(jax.vmap(lambda tt: signals.disturbance_value(p, tt))(t)).max(0)
     np.testing.assert_allclose(peak, 0.5 * rated, rtol=1e-4)
 
@@ -82,9 +85,9 @@ def test_sensor_delay_and_noise_statistics():
     def run(key):
         def body(s, x):
             k, qk = x
-            y, s = signals.sensor_read(s, qk, sigma, k)
+            y, s = sensor.sensor_read(s, qk, sigma, k)
             return s, y
-        return jax.lax.scan(body, signals.sensor_init(jnp.asarray(q[0]), delay, key), (jnp.arange(n), q))[1]
+        return jax.lax.scan(body, sensor.sensor_init(jnp.asarray(q[0]), delay, key), (jnp.arange(n), q))[1]
 
     ys = np.asarray(jax.jit(jax.vmap(run))(jax.random.split(jax.random.PRNGKey(3), 2)))
     delayed = np.concatenate([np.repeat(q[:1], delay, 0), q[:-delay]])
@@ -98,14 +101,15 @@ def test_sensor_delay_and_noise_statistics():
     again = np.asarray(jax.jit(run)(jax.random.split(jax.random.PRNGKey(3), 2)[0]))
     np.testing.assert_array_equal(again, ys[0])  # same key, same noise
     # zero noise: exactly the delayed signal
-    z = jax.lax.scan(lambda s, x: signals.sensor_read(s, x[1], 0.0, x[0])[::-1],
-                     signals.sensor_init(jnp.asarray(q[0]), delay, jax.random.PRNGKey(0)), (jnp.arange(50), q[:50]))[1]
+    z = jax.lax.scan(lambda s, x: sensor.sensor_read(s, x[1], 0.0, x[0])[::-1],
+                     sensor.sensor_init(jnp.asarray(q[0]), delay, jax.random.PRNGKey(0)), (jnp.arange(50), q[:50]))[1]
     np.testing.assert_array_equal(np.asarray(z), delayed[:50])
 
 
 @pytest.mark.parametrize("kind", ["sine", "triangle", "smooth_step", "square"])
 def test_reference_derivatives_match_finite_differences(kind):
-    ref = signals.make_reference(6, kind, amp_deg=np.linspace(10, 20, 6), freq=0.7, t0=0.13)
+    ref = signals.make_reference(6, kind, amp_deg=np.linspace(10, 20, 6), freq=0.7, t0=0.13, phase=0.0,
+                                     offset_deg=0.0, ff=False)
     t = jnp.linspace(0.0, 2.0, 4001)
     h = 1e-6
     q = lambda tt: jax.vmap(lambda x: signals.reference_value(ref, x))(tt)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from drsmc_jax import config as cfglib
-from drsmc_jax import controllers, eso as eso_lib, ga, objectives, tuning
+from drsmc_jax import controllers, eso as eso_lib, ga, objectives, tune
 from drsmc_jax.gains import load_gains
 from drsmc_jax.loop import SensorConfig, make_rollout, stack_scenarios
 
@@ -63,12 +63,12 @@ def law_traces(arm, cfg):
     ctrl = controllers.make("smc", arm)
     p = cfglib.default_gains(cfg, ctrl, arm.nj, arm)
     rec = ("q", "dq", "q_meas", "q_ref", "q_law", "dq_law", "tau")
-    full = jax.jit(jax.vmap(make_rollout(arm, ctrl, 400, record=rec), in_axes=(None, 0)))(p, scs)
+    full = jax.jit(jax.vmap(make_rollout(arm, ctrl, 400, sensor=cfglib.sensor_from_config(cfg), record=rec), in_axes=(None, 0)))(p, scs)
     out = {}
     for conv in ("paper", "raw"):
-        w = objectives.LawWeights(T0=0.2, dT=0.1, errors=conv)
+        w = tune.settings_from_config(cfg).law_w._replace(T0=0.2, dT=0.1, errors=conv)
         red = objectives.law_reducer(DT, 400, w, u_scale=arm.rated_torque)
-        out[conv] = (w, jax.jit(jax.vmap(make_rollout(arm, ctrl, 400, reducer=red), in_axes=(None, 0)))(p, scs))
+        out[conv] = (w, jax.jit(jax.vmap(make_rollout(arm, ctrl, 400, sensor=cfglib.sensor_from_config(cfg), reducer=red), in_axes=(None, 0)))(p, scs))
     return full, out
 
 
@@ -90,10 +90,10 @@ def test_law_objective_and_in_scan_reducer_match_eqs26_27(arm, cfg):
 
 def test_eso_stage_replay_equals_explicit_observer(cfg, arm):
     cfg = cfglib.load_config(overrides=TINY)
-    s = tuning.settings_from_config(cfg)
-    st = tuning.eso_stage(arm, cfg, "ladrc", s)
+    s = tune.settings_from_config(cfg)
+    st = tune.eso_stage(arm, cfg, "ladrc", s)
     d = st.sample(jax.random.PRNGKey(5))
-    g = tuning.encode(st.space, st.base)
+    g = tune.encode(st.space, st.base)
     got = np.asarray(st.loss(jnp.asarray(g), d))
     p = st.base
     Js = []
@@ -154,8 +154,8 @@ def test_tune_controller_small_budget_beats_defaults(tmp_path):
 
 def test_diverged_and_infeasible_candidates_score_inf(arm):
     cfg = cfglib.load_config(overrides=TINY)
-    s = tuning.settings_from_config(cfg)
-    st = tuning.law_stage(arm, cfg, "pid", s)
+    s = tune.settings_from_config(cfg)
+    st = tune.law_stage(arm, cfg, "pid", s)
     good = st.base
     bad_nan = good._replace(kp=good.kp.at[2].set(jnp.nan))
     params = jax.tree_util.tree_map(lambda *x: jnp.stack(x), good, bad_nan)
@@ -163,13 +163,13 @@ def test_diverged_and_infeasible_candidates_score_inf(arm):
     assert np.all(np.isfinite(J[0])) and np.all(np.isinf(J[1]))
     # unstable ESO gains (Remark 1) and a slow observer (beta3 / beta2 under the floor)
     # are infeasible: the GA's fitness is inf there, without crashing the batch
-    est = tuning.eso_stage(arm, cfg, "drsmc", s)
+    est = tune.eso_stage(arm, cfg, "drsmc", s)
     b = est.base
     unstable = b._replace(beta3=b.beta1 * b.beta2 * 2.0)
     slow = b._replace(beta3=b.beta3.at[1].set(0.5 * dict(s.eso_dist_bw_min)["drsmc"] * b.beta2[1]))
     ok = np.asarray(est.feasible(jax.tree_util.tree_map(lambda *x: jnp.stack(x), b, unstable, slow)))
     assert ok[0].all() and not ok[1].any() and ok[2].tolist() == [True, False] + [True] * 4
-    genes = jnp.stack([jnp.asarray(tuning.encode(est.space, p)) for p in (b, unstable, slow)])
+    genes = jnp.stack([jnp.asarray(tune.encode(est.space, p)) for p in (b, unstable, slow)])
     F = np.asarray(est.fitness(genes, jax.random.PRNGKey(0)))
     assert np.all(np.isfinite(F[0])) and np.all(np.isinf(F[1])) and np.isinf(F[2, 1]) and np.isfinite(F[2, 0])
 
@@ -177,9 +177,9 @@ def test_diverged_and_infeasible_candidates_score_inf(arm):
 def test_gradient_refinement_matches_fd_and_descends(arm):
     cfg = cfglib.load_config(overrides=TINY + ["tune.horizon_s=0.25", "tune.refine_steps=3", "tune.refine_scenarios=1",
                                                "tune.refine_lr=0.02"])
-    s = tuning.settings_from_config(cfg)
-    st = tuning.law_stage(arm, cfg, "pid", s)
-    g0 = jnp.asarray(tuning.encode(st.space, st.base))
+    s = tune.settings_from_config(cfg)
+    st = tune.law_stage(arm, cfg, "pid", s)
+    g0 = jnp.asarray(tune.encode(st.space, st.base))
     sc = st.sample(jax.random.PRNGKey(3))
     loss = lambda g, d: jnp.sum(st.loss(g, d))  # noqa: E731  (the per-joint surrogate J, summed)
     val, grad = jax.jit(jax.value_and_grad(loss))(g0, sc)
@@ -189,9 +189,9 @@ def test_gradient_refinement_matches_fd_and_descends(arm):
     np.testing.assert_allclose(float(jnp.sum(grad * v)), float(fd), rtol=0.02)
     # refinement from the defaults lowers the exact (non-surrogate) closed-loop J_e on its
     # check scenarios (sum of log J over the joints, what each step must lower)
-    g1, before, after = tuning.refine(st, g0, s, progress=False)
+    g1, before, after = tune.refine(st, g0, s, progress=False)
     assert np.sum(np.log(after)) < np.sum(np.log(before)) and np.mean(after) < np.mean(before)
-    p1 = tuning.stage_params(st, jnp.asarray(g1)[None])
+    p1 = tune.stage_params(st, jnp.asarray(g1)[None])
     check = np.asarray(st.evaluate(p1, jax.random.fold_in(jax.random.PRNGKey(s.seed), 10 ** 6 + 2)))[0]
     np.testing.assert_allclose(check, after, rtol=1e-5)  # "after" is the exact score of what it returned
 
@@ -209,12 +209,12 @@ def test_select_scores_the_assembled_set_as_a_whole():
         c = 10.0 * (x[:, 0] - x[:, 1]) ** 2
         return np.stack([(x[:, 0] - 0.2) ** 2 + c, (x[:, 1] - 0.8) ** 2 + c], 1) + 0.01
 
-    st = tuning.Stage("toy", space, P(np.zeros(2)), None, evaluate, None, None)
+    st = tune.Stage("toy", space, P(np.zeros(2)), None, evaluate, None, None)
     # member A is good for joint 0 only at x=(0.2, 0.2), member B for joint 1 at (0.8, 0.8)
     genes = np.array([[[0.2], [0.2]], [[0.8], [0.8]], [[0.5], [0.5]]])
-    res = tuning.GAResult(genes, evaluate(P(genes[..., 0])), np.zeros((1, 2)), genes[:1], 1, 0.0, 0.0)
+    res = tune.GAResult(genes, evaluate(P(genes[..., 0])), np.zeros((1, 2)), genes[:1], 1, 0.0, 0.0)
     start = np.array([[0.5], [0.5]])
-    out = tuning.select(st, res, top=3, hall=1, start_genes=start)
+    out = tune.select(st, res, top=3, hall=1, start_genes=start)
     J_out = evaluate(P(out[None, :, 0]))[0]
     J_start = evaluate(P(start[None, :, 0]))[0]
     naive = np.array([[0.2], [0.8]])  # what a per-joint pick alone would assemble
@@ -231,13 +231,13 @@ def test_select_skips_infeasible_candidates_but_scores_the_start_as_it_is():
     def evaluate(p):
         return (np.asarray(p.x) - 0.2) ** 2 + 1e-3
 
-    st = tuning.Stage("toy", space, P(np.zeros(1)), None, evaluate, None, None,
+    st = tune.Stage("toy", space, P(np.zeros(1)), None, evaluate, None, None,
                       feasible=lambda p: np.asarray(p.x) >= 0.22)
     genes = np.array([[[0.2]], [[0.25]], [[0.9]]])  # best J but infeasible, feasible, poor
-    res = tuning.GAResult(genes, evaluate(P(genes[..., 0])), np.zeros((1, 1)), genes[:1], 1, 0.0, 0.0)
-    out = tuning.select(st, res, top=3, hall=1, start_genes=np.array([[0.1]]))  # start infeasible
+    res = tune.GAResult(genes, evaluate(P(genes[..., 0])), np.zeros((1, 1)), genes[:1], 1, 0.0, 0.0)
+    out = tune.select(st, res, top=3, hall=1, start_genes=np.array([[0.1]]))  # start infeasible
     np.testing.assert_allclose(out, [[0.25]])
-    out = tuning.select(st, res, top=3, hall=1, start_genes=np.array([[0.21]]))  # start beats 0.25
+    out = tune.select(st, res, top=3, hall=1, start_genes=np.array([[0.21]]))  # start beats 0.25
     np.testing.assert_allclose(out, [[0.21]])
 
 
@@ -251,13 +251,13 @@ def test_guard_never_returns_worse_than_the_start_on_any_joint():
         b = np.asarray(p.beta1)
         return np.where(b == 9.0, 100.0, np.where(b == 2.0, 0.5, 1.0))
 
-    g = tuning.guard(evaluate, start, {"tuned": tuned}, mix_fields=("beta1",))
+    g = tune.guard(evaluate, start, {"tuned": tuned}, mix_fields=("beta1",))
     np.testing.assert_allclose(g.params.beta1, [2.0, 1.0, 2.0])
     assert "joints [1, 3]" in g.label and np.all(g.J_kept <= g.J_start)
     # helping everywhere: kept as it is; hurting everywhere: the start
-    g = tuning.guard(evaluate, start, {"tuned": tuned._replace(beta1=jnp.array([2.0, 2.0, 2.0]))}, ("beta1",))
+    g = tune.guard(evaluate, start, {"tuned": tuned._replace(beta1=jnp.array([2.0, 2.0, 2.0]))}, ("beta1",))
     assert g.label == "tuned" and np.all(np.asarray(g.params.beta1) == 2.0)
-    g = tuning.guard(evaluate, start, {"tuned": tuned._replace(beta1=jnp.array([9.0, 9.0, 9.0]))}, ("beta1",))
+    g = tune.guard(evaluate, start, {"tuned": tuned._replace(beta1=jnp.array([9.0, 9.0, 9.0]))}, ("beta1",))
     assert g.label == "start"
 
     def coupled(p):  # joints coupled: a mix that helps each joint alone hurts joint 0 as a whole
@@ -265,16 +265,16 @@ def test_guard_never_returns_worse_than_the_start_on_any_joint():
         mixed = (b[:, 0] != b[:, 1])[:, None]
         return np.where(mixed, np.array([3.0, 0.5, 1.0]), np.where(b == 2.0, 0.5, np.where(b == 9.0, 100.0, 1.0)))
 
-    g = tuning.guard(coupled, start, {"tuned": tuned}, ("beta1",))
+    g = tune.guard(coupled, start, {"tuned": tuned}, ("beta1",))
     assert g.label == "start" and np.all(g.J_kept <= g.J_start)
 
 
 def test_boundary_layer_bound_makes_chattering_laws_infeasible(arm):
     cfg = cfglib.load_config(overrides=TINY)
-    s = tuning.settings_from_config(cfg)
-    st = tuning.law_stage(arm, cfg, "smc", s)
+    s = tune.settings_from_config(cfg)
+    st = tune.law_stage(arm, cfg, "smc", s)
     b = st.base
-    assert float(np.max(np.asarray(tuning.boundary_layer_gain(b, arm.dt)))) <= s.bl_gain_max
+    assert float(np.max(np.asarray(tune.boundary_layer_gain(b, arm.dt)))) <= s.bl_gain_max
     loud = b._replace(phi=b.phi.at[4].set(0.001))  # dt (k + xi/phi) = 5 on joint 5
     both = jax.tree_util.tree_map(lambda *x: jnp.stack(x), b, loud)
     ok = np.asarray(st.feasible(both))

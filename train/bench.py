@@ -15,7 +15,7 @@ model: a lower bound on the work the closed loop does).
 Each closed-loop row also gives the kernels XLA launches per control step (the
 non-trivial instructions of the scan's loop body, from the compiled HLO) and
 the executable's temporary buffer size; --grad times jax.value_and_grad of the
-law stage's own smooth, checkpointed refinement loss (tuning.law_stage(...).loss,
+law stage's own smooth, checkpointed refinement loss (tune.law_stage(...).loss,
 summed over a population of batch / n_scenarios candidates) beside its forward.
 """
 from __future__ import annotations
@@ -147,12 +147,16 @@ def _mb(b):
     return float("nan") if b is None else b / 2 ** 20
 
 
+# the benchmark's workload: references of every form, 10-25 deg, 0.25-1.5 Hz
+BENCH_REFS = ((10.0, 25.0), (0.25, 1.5), ("square", "sine", "triangle", "smooth_step"))
+
+
 def bench_closed_loop(arm, ctrl, params, q0, batch: int, horizon: int, sensor, repeats: int = 3, actuator=None,
                       unroll: int = 1, detail: dict | None = None):
     run = make_rollout(arm, ctrl, horizon, sensor=sensor, record=("q",), actuator=actuator, unroll=unroll)
     f = jax.jit(jax.vmap(run, in_axes=(None, 0)))
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
-    refs = signals.random_references(jax.random.PRNGKey(1), batch, arm.nj)
+    refs = signals.random_references(jax.random.PRNGKey(1), batch, arm.nj, *BENCH_REFS)
     refs = refs._replace(offset=refs.offset + q0)
     dist = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), signals.no_disturbance(arm.nj))
     sc = Scenario(refs, dist, keys, jnp.broadcast_to(q0, (batch, arm.nj)))
@@ -198,14 +202,14 @@ def bench_mujoco_c(arm, nthread: int, batch: int, nstep: int, q0) -> float:
 def bench_ga(arm, cfg, name: str, repeats: int = 3, unroll: int | None = None) -> dict:
     """Seconds per GA generation (fitness of the whole population plus the GA step) of
     the ESO and law stages at the config's budget, after compilation."""
-    from drsmc_jax import optim, tuning
-    settings = tuning.settings_from_config(cfg)
+    from drsmc_jax import optim, tune
+    settings = tune.settings_from_config(cfg)
     if unroll is not None:
         settings = dataclasses.replace(settings, unroll=unroll)
     stages = []
     if name in ("ladrc", "drsmc"):
-        stages.append(("eso", tuning.eso_stage(arm, cfg, name, settings)))
-    stages.append(("law", tuning.law_stage(arm, cfg, name, settings)))
+        stages.append(("eso", tune.eso_stage(arm, cfg, name, settings)))
+    stages.append(("law", tune.law_stage(arm, cfg, name, settings)))
     out = {}
     c = settings.ga
     for tag, st in stages:
@@ -234,18 +238,18 @@ def bench_ga(arm, cfg, name: str, repeats: int = 3, unroll: int | None = None) -
 
 def bench_grad(arm, cfg, name: str, batch: int, horizon: int, repeats: int = 3) -> dict:
     """Forward and jax.value_and_grad of the law stage's smooth, checkpointed loss
-    (tuning.law_stage(..., smooth=True).loss: J_e of tanh/fhan-smoothed laws) summed
+    (tune.law_stage(..., smooth=True).loss: J_e of tanh/fhan-smoothed laws) summed
     over P = batch // n_scenarios candidates on n_scenarios scenarios, w.r.t. the
     candidates' genes (P, nj, d)."""
-    from drsmc_jax import ga, tuning
-    settings = tuning.settings_from_config(cfg)
+    from drsmc_jax import ga, tune
+    settings = tune.settings_from_config(cfg)
     settings = dataclasses.replace(settings, horizon_s=horizon * arm.dt)
     S = settings.n_scenarios
     P = max(1, batch // S)
-    st = tuning.law_stage(arm, cfg, name, settings, smooth=True)
+    st = tune.law_stage(arm, cfg, name, settings, smooth=True)
     genes = ga.init_population(jax.random.PRNGKey(0), P, arm.nj, len(st.space.names))
     q0 = cfglib.q0_from_config(cfg, arm)
-    sc = tuning.sample_scenarios(jax.random.PRNGKey(1), S, arm, q0, settings.train, settings.horizon_s)
+    sc = tune.sample_scenarios(jax.random.PRNGKey(1), S, arm, q0, settings.train, settings.horizon_s)
 
     def total(g, s):
         return jnp.sum(jax.vmap(st.loss, in_axes=(0, None))(g, s))
@@ -358,7 +362,7 @@ def main(argv=None):
                   f"{r['pipeline_estimate_s']:.0f} s")
     if args.grad:
         print(f"gradient through the rollout ({args.horizon} steps, jax.checkpoint on the scan body), "
-              f"smooth law loss of tuning.law_stage:")
+              f"smooth law loss of tune.law_stage:")
         print(f"{'controller':<10}{'batch':>7}{'P x S':>10}{'mode':>9}{'steps/s':>14}{'seconds':>10}"
               f"{'compile [s]':>13}{'temp [MiB]':>12}{'peak [MiB]':>12}")
         results["grad"] = []

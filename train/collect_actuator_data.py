@@ -70,7 +70,8 @@ def collect(cfg, runs: int, seconds: float, seed: int, twin_cfg: TwinConfig = Tw
                        record=("q", "dq", "tau_cmd", "tau"))
     key = jax.random.PRNGKey(seed)
     q0 = jnp.asarray(cfglib.q0_from_config(cfg, arm), jnp.zeros(0).dtype)
-    refs = signals.random_references(key, runs, arm.nj, amp_deg=(5.0, 25.0), freq=(0.2, 4.0))
+    refs = signals.random_references(key, runs, arm.nj, amp_deg=(5.0, 25.0), freq=(0.2, 4.0),
+                                     forms=("square", "sine", "triangle", "smooth_step"))
     refs = refs._replace(offset=refs.offset + q0)
     dist = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (runs,) + x.shape), signals.no_disturbance(arm.nj))
     sc = Scenario(refs, dist, jax.random.split(jax.random.fold_in(key, 1), runs), jnp.broadcast_to(q0, (runs, arm.nj)))

@@ -7,7 +7,7 @@ it returns: their closed-loop J_e on the fixed validation scenarios (which no
 variant saw) against the start, per joint and in the mean (lower is better),
 after the same guard. "ga" and "cma" get the same budget (population x
 generations x n_scenarios rollouts of horizon_s), stage, scorer and selection;
-"ga+grad" refines the GA's pick with --grad-steps gradient steps (tuning.refine:
+"ga+grad" refines the GA's pick with --grad-steps gradient steps (tune.refine:
 smooth surrogates, each move kept per joint where the exact J_e of a separate
 check draw fell); "grad" takes those steps from the defaults alone (DiffTune-
 style). Wall seconds of each search (after the scorer and the gradient are
@@ -39,7 +39,7 @@ import drsmc_jax  # noqa: E402,F401  (sets the CPU XLA flag before JAX starts)
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from drsmc_jax import config as cfglib, controllers, io_util, optim, tuning  # noqa: E402
+from drsmc_jax import config as cfglib, controllers, io_util, optim, tune  # noqa: E402
 from train.common import fail  # noqa: E402
 
 
@@ -48,9 +48,9 @@ VARIANTS = optim.OPTIMIZERS + ("ga+grad", "grad")
 
 def compare(arm, cfg, name: str, optimizers, grad_steps: int = 20) -> dict:
     """{variant: {J_e per joint and mean, seconds, rollouts}} plus the start's J_e."""
-    settings = dataclasses.replace(tuning.settings_from_config(cfg), refine_steps=grad_steps)
-    st = tuning.law_stage(arm, cfg, name, settings, smooth=any("grad" in o for o in optimizers))
-    start = tuning.encode(st.space, st.base)
+    settings = dataclasses.replace(tune.settings_from_config(cfg), refine_steps=grad_steps)
+    st = tune.law_stage(arm, cfg, name, settings, smooth=any("grad" in o for o in optimizers))
+    start = tune.encode(st.space, st.base)
     rollouts = settings.ga.population * settings.n_scenarios * settings.ga.generations
     out = {}
     # compile before timing: the population scorer (GA and CMA share it) and the gradient
@@ -58,28 +58,28 @@ def compare(arm, cfg, name: str, optimizers, grad_steps: int = 20) -> dict:
     jax.block_until_ready(st.fitness(jax.numpy.broadcast_to(start, (P,) + start.shape), jax.random.PRNGKey(0)))
     if any("grad" in o for o in optimizers):
         sc = st.sample(jax.random.fold_in(jax.random.PRNGKey(settings.seed), 10 ** 6 + 1))
-        jax.block_until_ready(tuning.log_loss_grad(st.loss)(jax.numpy.asarray(start), sc))
+        jax.block_until_ready(tune.log_loss_grad(st.loss)(jax.numpy.asarray(start), sc))
     picks = {}
     for opt in optimizers:
         t0 = time.perf_counter()
         if opt in optim.OPTIMIZERS:
-            res = tuning.run_search(st, dataclasses.replace(settings, optimizer=opt), nj=arm.nj, seeds=start[None],
+            res = tune.run_search(st, dataclasses.replace(settings, optimizer=opt), nj=arm.nj, seeds=start[None],
                                     progress=False)
             search_s = time.perf_counter() - t0
-            genes = tuning.select(st, res, start_genes=start)
+            genes = tune.select(st, res, start_genes=start)
             n = rollouts
         else:
             first = "ga" if opt == "ga+grad" else None
             if first and first not in picks:
                 raise ValueError(f"{opt} refines the pick of {first}: list {first} before it")
-            genes = tuning.refine(st, picks[first][0] if first else start, settings, progress=False)[0]
+            genes = tune.refine(st, picks[first][0] if first else start, settings, progress=False)[0]
             search_s = time.perf_counter() - t0
             n = None  # gradient steps, not rollouts of the population budget
         secs = search_s + (picks[first][1] if opt == "ga+grad" else 0.0)
         picks[opt] = (genes, secs)
         # start and pick scored in one batch (the guard's): float32 sliding-mode loops scored in
         # batches of other shapes differ by a few % per joint, so every comparison is in-batch
-        g = tuning.guard(st.evaluate, st.base, {opt: tuning.stage_params(st, genes)})
+        g = tune.guard(st.evaluate, st.base, {opt: tune.stage_params(st, genes)})
         out.setdefault("start", {"J_e": np.asarray(g.J_start).tolist(), "J_e_mean": float(np.mean(g.J_start))})
         out[opt] = {"J_e": np.asarray(g.J_kept).tolist(), "J_e_mean": float(np.mean(g.J_kept)),
                     "kept": g.label,
@@ -124,7 +124,7 @@ def main(argv=None) -> dict:
         arm = cfglib.arm_from_config(cfg)
     except (cfglib.ConfigError, OSError, ValueError) as exc:
         fail(str(exc))
-    s = tuning.settings_from_config(cfg)
+    s = tune.settings_from_config(cfg)
     print(f"budget: population {s.ga.population} x {s.ga.generations} generations x {s.n_scenarios} scenarios "
           f"of {s.horizon_s} s; device {jax.devices()[0].platform}; plant step {arm.backend}", flush=True)
     out = {"meta": {"budget": {"population": s.ga.population, "generations": s.ga.generations,

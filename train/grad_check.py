@@ -5,7 +5,7 @@
 At the given gains (the config's unless --gains-dir), per joint j and on the same
 refinement scenarios:
 - the gradient of J_j w.r.t. joint j's own genes (GA gene units) three ways:
-  autodiff through the smooth surrogate law (what tuning.refine follows),
+  autodiff through the smooth surrogate law (what tune.refine follows),
   autodiff through the law as it runs, and central finite differences of
   the law as it runs (the exact loss; step --fd-eps gene units);
 - cos(surrogate, FD) and cos(exact autodiff, FD): 1 is a perfect direction,
@@ -55,16 +55,16 @@ def check(arm, cfg, name: str, gains_path, horizon_s: float, S: int, eps: float)
     import jax.numpy as jnp
     import numpy as np
 
-    from drsmc_jax import controllers, tuning
+    from drsmc_jax import controllers, tune
     from drsmc_jax.gains import load_gains
-    s = dataclasses.replace(tuning.settings_from_config(cfg), horizon_s=horizon_s, refine_scenarios=S)
+    s = dataclasses.replace(tune.settings_from_config(cfg), horizon_s=horizon_s, refine_scenarios=S)
     base = None
     if gains_path is not None:
         base = load_gains(gains_path, controllers.make(name, arm), arm.nj)
-    sur = tuning.law_stage(arm, cfg, name, s, base=base, smooth=True)
-    ex = tuning.law_stage(arm, cfg, name, s, base=sur.base, smooth=True, surrogate=False)
+    sur = tune.law_stage(arm, cfg, name, s, base=base, smooth=True)
+    ex = tune.law_stage(arm, cfg, name, s, base=sur.base, smooth=True, surrogate=False)
     names = sur.space.names
-    g0 = jnp.asarray(tuning.encode(sur.space, sur.base))
+    g0 = jnp.asarray(tune.encode(sur.space, sur.base))
     nj, d = g0.shape
     sc = sur.sample(jax.random.fold_in(jax.random.PRNGKey(s.seed), 10 ** 6 + 1))
 
@@ -106,14 +106,14 @@ def norm_sweep(arm, cfg, name: str, gains_path, horizons, S: int) -> list:
     import jax.numpy as jnp
     import numpy as np
 
-    from drsmc_jax import controllers, tuning
+    from drsmc_jax import controllers, tune
     from drsmc_jax.gains import load_gains
     out = []
     for h in horizons:
-        s = dataclasses.replace(tuning.settings_from_config(cfg), horizon_s=h, refine_scenarios=S)
+        s = dataclasses.replace(tune.settings_from_config(cfg), horizon_s=h, refine_scenarios=S)
         base = load_gains(gains_path, controllers.make(name, arm), arm.nj) if gains_path else None
-        st = tuning.law_stage(arm, cfg, name, s, base=base, smooth=True)
-        g0 = jnp.asarray(tuning.encode(st.space, st.base))
+        st = tune.law_stage(arm, cfg, name, s, base=base, smooth=True)
+        g0 = jnp.asarray(tune.encode(st.space, st.base))
         sc = st.sample(jax.random.fold_in(jax.random.PRNGKey(s.seed), 10 ** 6 + 1))
         G = np.asarray(own(jax.jit(jax.jacrev(st.loss))(g0, sc), arm.nj))
         out.append({"horizon_s": h, "norm_per_joint": np.linalg.norm(G, axis=-1).tolist(),

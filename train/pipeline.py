@@ -13,60 +13,61 @@ from train import common
 
 def build_parser(names=common.CONTROLLERS):
     """`names`: the --controller choices besides 'all' (main passes the live registry)."""
-    return common.tuning_parser(__doc__, tuple(names) + ("all",), prog="python -m train.pipeline")
+    p = common.tuning_parser(__doc__, tuple(names) + ("all",), prog="python -m train.pipeline")
+    p.add_argument("--net", default=None, help="actuation network (.npz from train.train_actuator) in the loop "
+                   "of the law stages and guards (Sec. 3.2); default: the ideal actuator")
+    return p
 
 
 # --help answers before JAX loads (the imports below take seconds)
 if __name__ == "__main__" and common.help_requested():
     build_parser().parse_args()
 
-import copy  # noqa: E402
-import dataclasses  # noqa: E402
 import pathlib  # noqa: E402
 
 import drsmc_jax  # noqa: E402,F401  (sets the CPU XLA flag before JAX starts)
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 
-from drsmc_jax import controllers, tuning  # noqa: E402
+from drsmc_jax import controllers, tune  # noqa: E402
 from train import simulate, tuning_cli  # noqa: E402
+from train.common import fail  # noqa: E402
 
-HAS_ESO = ("ladrc", "drsmc")
 
-
-def run_one(args, cfg, arm, settings, controller: str) -> dict:
+def run_one(args, cfg, arm, settings, sharding, controller: str, actuator=None, actuator_id: str = "") -> dict:
+    """tune.pipeline for one controller (`actuator` in the loop, default ideal); each stage's
+    gains are written as it ends (<c>_eso.json, <c>_law.json, then <c>.json, the fine-tuned
+    result)."""
     print(f"=== {controller} ===")
-    base = tuning_cli.load_base(None, cfg, arm, controller)
-    if controller in HAS_ESO:  # the guard keeps the J-tuned ESO only where J_e does not suffer
-        st = tuning.eso_stage(arm, cfg, controller, settings, base, sharding=tuning_cli.SHARDING)
-        base = tuning_cli.run_stage(args, cfg, arm, settings, st, controller, f"{controller}_eso", "J", base)["params"]
-    st = tuning.law_stage(arm, cfg, controller, settings, base, sharding=tuning_cli.SHARDING)
-    r = tuning_cli.run_stage(args, cfg, arm, settings, st, controller, f"{controller}_law", "J_e", base)
-    base = r["params"]
-    # joint fine-tune over the ESO and law parameters together, seeded with the result so far
-    fcfg = copy.deepcopy(cfg)
-    bounds = fcfg["tune"]["bounds"]
-    joint = dict(bounds.get(f"eso_{controller}", {}))
-    joint.update(bounds[controller])
-    bounds[f"joint_{controller}"] = joint
-    fine = dataclasses.replace(settings, ga=settings.ga._replace(generations=max(2, settings.ga.generations // 3)))
-    st = tuning.law_stage(arm, fcfg, controller, fine, base, table=f"joint_{controller}", sharding=tuning_cli.SHARDING)
-    return tuning_cli.run_stage(args, fcfg, arm, fine, st, controller, controller, "J_e", base)
+    labels = {f"{controller}_eso": "J"}
+    results = {}
+
+    def write(tag, stage, st_settings, r):
+        if r.stopped:
+            results[tag] = tuning_cli.stopped_note(r, pathlib.Path(args.out) / f"{tag}.ckpt.npz")
+        else:
+            results[tag] = tuning_cli.write_result(args.out, tag, controller, labels.get(tag, "J_e"), arm, cfg,
+                                                   st_settings, stage, r,
+                                                   {"actuator": "ideal" if actuator is None else actuator.name,
+                                                    "actuator_id": actuator_id})
+
+    try:
+        tune.pipeline(arm, cfg, controller, settings, sharding=sharding, actuator=actuator, actuator_id=actuator_id,
+                      checkpoint_dir=pathlib.Path(args.out),
+                      resume=args.resume, progress=not args.no_progress, on_stage=write)
+    except (FileNotFoundError, ValueError) as exc:
+        fail(str(exc))
+    return results.get(controller) or list(results.values())[-1]
 
 
 def main(argv=None):
     args = build_parser(controllers.names()).parse_args(argv)
-    cfg, arm, settings = tuning_cli.setup(args)
+    cfg, arm, settings, sharding = tuning_cli.setup(args)
     names = controllers.names() if args.controller == "all" else (args.controller,)
-    results = {n: run_one(args, cfg, arm, settings, n) for n in names}
+    act, act_id = tuning_cli.load_actuator(args.net, arm) if args.net else (None, "")
+    results = {n: run_one(args, cfg, arm, settings, sharding, n, act, act_id) for n in names}
     if args.controller == "all":
-        out = pathlib.Path(args.out)
-        base = ["--gains-dir", str(out), "--out", str(out)] + sum([["--set", s] for s in args.set], [])
-        if args.config:
-            base += ["--config", args.config]
         for scen in ("square", "disturbance"):
-            simulate.main(["--compare", "--scenario", scen] + base)
+            simulate.compare(cfg, arm, scen, out=args.out, gains_dir=args.out, config_file=args.config,
+                             overrides=args.set)
     return results
 
 

@@ -294,12 +294,20 @@ def render(res, notes: str | None = None) -> str:
          f"Budget: population {b.get('population')}, {b.get('generations')} generations per stage, "
          f"{b.get('scenarios_per_candidate')} scenarios per candidate, {b.get('horizon_s')} s rollouts "
          f"(paper: 400 x 400). Wall time: tuning {t.get('tuning_s', 0):.0f} s, evaluation "
-         f"{t.get('evaluation_s', 0):.0f} s, actuation network + transfer {t.get('actuation_s', 0):.0f} s.",
-         "Every number below is read from `metrics.json` in this folder; the gains are in `gains/`.",
+         f"{t.get('evaluation_s', 0):.0f} s, actuation network + transfer "
+         f"{t.get('actuation_net_s', 0) + t.get('actuation_s', 0):.0f} s.",
+         "Every number below is read from `metrics.json` in this folder; the gains are in `gains/`"
+         + (" (simulation) and `gains_net/` (hardware twin)." if meta.get("twin_gains_tuned_with") == "network"
+            else "."),
          "The paper's Table 1 is from the real robot; here 'simulation' is the nominal simulated arm "
          f"(plant step: {meta.get('plant_backend') or meta.get('config', {}).get('tune', {}).get('backend', 'mjx')}) and "
          "'hardware twin' the perturbed arm with the twin's drives (delay, current lag, noise, ripple, "
-         "Stribeck friction, +8 % links, 0.5 kg payload), which no tuner saw.",
+         "Stribeck friction, +8 % links, 0.5 kg payload), whose settings no tuner reads. "
+         + ("The simulation rows run gains tuned with the ideal actuator; the twin rows run gains tuned "
+            "with the actuation network in the loop (Sec. 3.2: learned from the twin's logs, as the paper "
+            "tunes for its robot), each by the same pipeline and budget."
+            if meta.get("twin_gains_tuned_with") == "network" else
+            "Both run gains tuned with the ideal actuator (no actuation network this run)."),
          "Errors are given in two conventions (see 'How the numbers are measured'): the **paper convention** "
          "e1 = law's reference - measured angle (Eq. 15), used for the comparison with the paper and for every "
          "verdict, and the **raw** convention q_d - true q beside it; each table says which it shows.", "",

@@ -6,16 +6,18 @@
     python -m train.report runs/reproduce           # rewrite report.md from metrics.json
 
 Steps, all from one config and the seeds given:
+0. the actuation network (data from the twin's drives, Fig. 3), unless --skip-actuator;
 1. tune PID, LADRC, SMC and DRSMC with the same pipeline and budget (ESO under J,
-   law under J_e, joint fine-tune), once per tuning seed (--seeds);
+   law under J_e, joint fine-tune), once per tuning seed (--seeds): with the ideal
+   actuator for the simulation rows, and again with the network in the loop for the
+   hardware-twin rows (Sec. 3.2: the paper tunes its robot's gains through the network);
 2. Table 1 (square wave, Figs. 6-7 / 10-11) and Table 2 (Eq. 29 disturbance,
    Figs. 8 / 12-13), in simulation and on the hardware twin, and Table 2 again
    with reference feed-forward (scenario disturbance_ff, nominal case);
 3. DRSMC under disturbance frequencies 0, 0.5, 1 and 4 Hz (Fig. 14);
 4. robustness: both tables over the tuning seeds, sensor-noise seeds and
    perturbed plants (link mass x0.9/1/1.1, friction x0.7/1/1.3);
-5. the actuation network (data from the twin, Fig. 3) and the transfer
-   experiment (Fig. 4);
+5. the transfer experiment (Fig. 4);
 then writes gains/, metrics.json, metrics.csv, robust_cases.csv, *.png and report.md
 (with <out>/notes.md, if present, under "Notes on unsupported claims").
 
@@ -67,7 +69,7 @@ import numpy as np  # noqa: E402
 
 from drsmc_jax import config as cfglib  # noqa: E402
 from drsmc_jax import io_util  # noqa: E402
-from drsmc_jax import controllers, evaluate, robust, tuning  # noqa: E402
+from drsmc_jax import controllers, evaluate, robust, tune  # noqa: E402
 from drsmc_jax.controllers.base import combine  # noqa: E402
 from drsmc_jax.gains import load_gains  # noqa: E402
 from drsmc_jax.loop import stack_scenarios  # noqa: E402
@@ -99,19 +101,20 @@ def parse(argv):
 
 
 # ----------------------------------------------------------------------------- tuning
-def tune_seed(args, cfg, arm, seed: int, out: pathlib.Path) -> dict:
-    """The four pipelines for one tuning seed; a controller whose final gains exist is
-    kept when resuming, an interrupted stage continues from its checkpoint."""
+def tune_seed(args, cfg, arm, sharding, seed: int, out: pathlib.Path, actuator=None, actuator_id: str = "") -> dict:
+    """The four pipelines for one tuning seed (`actuator` in the loop, default ideal); a
+    controller whose final gains exist is kept when resuming, an interrupted stage
+    continues from its checkpoint."""
     cfg_s = copy.deepcopy(cfg)
     cfg_s["tune"]["seed"] = seed
-    settings = tuning.settings_from_config(cfg_s)
+    settings = tune.settings_from_config(cfg_s)
     a = copy.copy(args)
     a.out = str(out)
     paths = {}
     for name in NAMES:
         final = out / f"{name}.json"
         if not (args.resume and final.is_file()):
-            r = pipeline.run_one(a, cfg_s, arm, settings, name)
+            r = pipeline.run_one(a, cfg_s, arm, settings, sharding, name, actuator, actuator_id)
             if r.get("stopped"):
                 fail(f"tuning {name} (seed {seed}) stopped early; rerun with --resume")
         paths[name] = final
@@ -150,19 +153,17 @@ class Evaluator:
         {metric: display value}})."""
         arm, cfg = self.arm, self.cfg
         scs, sc_cfgs, horizons = [], [], set()
+        q0 = cfglib.q0_from_config(cfg, arm)
         for c in cases:
-            name = c.get("scenario", scenario_name)
-            s = dict(cfg["scenario"][name])
+            s = cfglib.scenario_spec(cfg, c.get("scenario", scenario_name))
             if "dist_freq" in c:  # Fig. 14: windows of one reference period, whatever the disturbance's
-                s["dist_freq"] = c["dist_freq"]
-                s["metric_cycle_s"] = 1.0 / float(s.get("freq", 1.0))
-            ccfg = {**cfg, "scenario": {**cfg["scenario"], name: s}}  # only this scenario differs
-            sc, T = cfglib.scenario_from_config(ccfg, name, arm, jax.random.PRNGKey(c["noise"]))
-            scs.append(sc)
+                s = s.replace(dist_freq=c["dist_freq"], metric_cycle_s=1.0 / float(np.max(s.freq)))
+            scs.append(s.build(arm, q0, jax.random.PRNGKey(c["noise"])))
             sc_cfgs.append(s)
-            horizons.add(T)
+            horizons.add(s.horizon(arm.dt))
         if len(horizons) != 1:
             raise ValueError(f"one batch needs one horizon; these cases have {sorted(horizons)} steps")
+        T = horizons.pop()
         idx = jnp.asarray([NAMES.index(c["ctrl"]) for c in cases])
         params = tuple(stack_scenarios([gains_by_seed[c["tseed"]][n] for c in cases]) for n in NAMES)  # a pytree stack
         pl = jax.tree_util.tree_map(lambda x: jnp.asarray(x[np.asarray([c["plant"] for c in cases])]), plants)
@@ -170,7 +171,7 @@ class Evaluator:
         # metrics batched over the cases that share a scenario config (one eager pass per group)
         groups = {}
         for i, s in enumerate(sc_cfgs):
-            groups.setdefault(json.dumps(s, sort_keys=True, default=str), []).append(i)
+            groups.setdefault(s, []).append(i)
         per = [None] * len(cases)
         for ids in groups.values():
             sub = jax.tree_util.tree_map(lambda x: x[np.asarray(ids)], tr)
@@ -249,10 +250,11 @@ def member(tr, i):
 
 
 def _horizon(cfg, name, arm) -> int:
-    return int(round(float(cfg["scenario"][name]["horizon_s"]) / arm.dt))
+    return cfglib.scenario_spec(cfg, name).horizon(arm.dt)
 
 
-def experiments(args, cfg, arm, gains_by_seed, out: pathlib.Path) -> dict:
+def experiments(args, cfg, arm, gains: dict, out: pathlib.Path) -> dict:
+    """gains: {"sim": {seed: {controller: params}}, "twin": {...}} (the gains each place runs)."""
     ev = Evaluator(arm, cfg)
     base = robust.plant_params(arm)
     # the nominal plant is always in the grid: the tables use it
@@ -270,7 +272,7 @@ def experiments(args, cfg, arm, gains_by_seed, out: pathlib.Path) -> dict:
     tag = {"square": {"sim": "fig6_7", "twin": "fig10_11"}, "disturbance": {"sim": "fig8", "twin": "fig12_13"}}
     for scen, table in (("square", "table1"), ("disturbance", "table2")):
         keys = METRICS[scen]
-        t1 = float(cfg["scenario"][scen].get("dist_t1", 0.5))
+        t1 = float(cfglib.scenario_spec(cfg, scen).dist_t1)
         for where, plants in (("sim", grid), ("twin", twin_pl)):
             nom_pl = nominal if where == "sim" else 0
             cases = []
@@ -288,12 +290,12 @@ def experiments(args, cfg, arm, gains_by_seed, out: pathlib.Path) -> dict:
             # the feed-forward cases ride in the same batch (one compile) when the horizons match
             merge = bool(ff) and _horizon(cfg, FF_SCENARIO, arm) == _horizon(cfg, scen, arm)
             t0 = time.perf_counter()
-            tr, per = ev.run(where, scen, cases + (ff if merge else []), gains_by_seed, plants)
+            tr, per = ev.run(where, scen, cases + (ff if merge else []), gains[where], plants)
             if merge:
                 tr_ff, ff_idx = tr, list(range(len(cases), len(cases) + len(ff)))
                 per_ff, per = per[len(cases):], per[:len(cases)]
             elif ff:
-                tr_ff, per_ff = ev.run(where, FF_SCENARIO, ff, gains_by_seed, plants)
+                tr_ff, per_ff = ev.run(where, FF_SCENARIO, ff, gains[where], plants)
                 ff_idx = list(range(len(ff)))
             print(f"{scen}/{where}: {len(cases) + len(ff)} rollouts in {time.perf_counter() - t0:.1f}s "
                   "(incl. compile)", flush=True)
@@ -368,8 +370,9 @@ def experiments(args, cfg, arm, gains_by_seed, out: pathlib.Path) -> dict:
 
 
 # ------------------------------------------------------------------------- actuation
-def actuation(args, cfg_path_args, out: pathlib.Path) -> dict:
-    from train import collect_actuator_data, train_actuator, transfer
+def actuation_net(args, cfg_path_args, out: pathlib.Path) -> pathlib.Path:
+    """Fig. 3: logs from the twin's drives, then the actuation network trained on them."""
+    from train import collect_actuator_data, train_actuator
     d = out / "actuator"
     log = d / "twin_log.npz"
     net = d / "net.npz"
@@ -378,6 +381,12 @@ def actuation(args, cfg_path_args, out: pathlib.Path) -> dict:
     if not (args.resume and net.is_file()):
         train_actuator.main(cfg_path_args + ["--data", str(log), "--out", str(net), "--plot",
                                              str(out / "fig3_actuation_network.png"), "--no-progress"])
+    return net
+
+
+def actuation(args, cfg_path_args, out: pathlib.Path, net: pathlib.Path) -> dict:
+    """The network's validation error and Fig. 4's transfer experiment."""
+    from train import transfer
     with np.load(net, allow_pickle=False) as z:
         meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
     tr_args = cfg_path_args + ["--controller", "drsmc", "--net", str(net), "--out", str(out / "transfer"),
@@ -432,36 +441,50 @@ def summary_rows(res) -> list:
 def main(argv=None):
     args = parse(argv)
     t_start = time.perf_counter()
-    cfg, arm, settings = tuning_cli.setup(args)
+    cfg, arm, settings, sharding = tuning_cli.setup(args)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg_args = (["--config", args.config] if args.config else []) + sum([["--set", s] for s in args.set], [])
     timings = {}
-    gains_by_seed, gain_paths = {}, {}
+    net = None
+    if not args.skip_actuator:  # first: the robot's gains are tuned through it
+        t0 = time.perf_counter()
+        net = actuation_net(args, cfg_args, out)
+        timings["actuation_net_s"] = time.perf_counter() - t0
+    # simulation tables: gains tuned with the ideal actuator; hardware-twin tables: gains tuned
+    # with the network learned from the twin's logs in the loop (Sec. 3.2, as for the robot)
+    variants = [("ideal", "tune", "gains", None, "")]
+    if net is not None:
+        act, act_id = tuning_cli.load_actuator(net, arm)
+        variants.append(("network", "tune_net", "gains_net", act, act_id))
+    gains, gain_paths = {}, {}
     t0 = time.perf_counter()
-    for s in args.seed_list:
-        tdir = out / "tune" / f"seed{s}"
-        if args.skip_tune:
-            paths = {n: tdir / f"{n}.json" for n in NAMES}
-            missing = [str(p) for p in paths.values() if not p.is_file()]
-            if missing:
-                fail(f"--skip-tune but no gains at {missing}; run without --skip-tune first")
-        else:
-            paths = tune_seed(args, cfg, arm, s, tdir)
-        gains_by_seed[s] = load_all(arm, paths)
-        gdir = out / "gains" / f"seed{s}"
-        gdir.mkdir(parents=True, exist_ok=True)
-        for n, p in paths.items():
-            shutil.copyfile(p, gdir / f"{n}.json")
-        gain_paths[s] = {n: str(gdir / f"{n}.json") for n in paths}
+    for label, tname, gname, act, act_id in variants:
+        gains[label], gain_paths[label] = {}, {}
+        for s in args.seed_list:
+            tdir = out / tname / f"seed{s}"
+            if args.skip_tune:
+                paths = {n: tdir / f"{n}.json" for n in NAMES}
+                missing = [str(p) for p in paths.values() if not p.is_file()]
+                if missing:
+                    fail(f"--skip-tune but no gains at {missing}; run without --skip-tune first")
+            else:
+                paths = tune_seed(args, cfg, arm, sharding, s, tdir, act, act_id)
+            gains[label][s] = load_all(arm, paths)
+            gdir = out / gname / f"seed{s}"
+            gdir.mkdir(parents=True, exist_ok=True)
+            for n, p in paths.items():
+                shutil.copyfile(p, gdir / f"{n}.json")
+            gain_paths[label][s] = {n: str(gdir / f"{n}.json") for n in paths}
     timings["tuning_s"] = time.perf_counter() - t0
+    twin_label = "network" if net is not None else "ideal"
     t0 = time.perf_counter()
-    res = experiments(args, cfg, arm, gains_by_seed, out)
+    res = experiments(args, cfg, arm, {"sim": gains["ideal"], "twin": gains[twin_label]}, out)
     timings["evaluation_s"] = time.perf_counter() - t0
     robust_rows = res.pop("_robust_rows")
-    if not args.skip_actuator:
+    if net is not None:
         t0 = time.perf_counter()
-        res["actuation"] = actuation(args, cfg_args, out)
+        res["actuation"] = actuation(args, cfg_args, out, net)
         timings["actuation_s"] = time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - t_start
     dev = jax.devices()[0]
@@ -469,7 +492,8 @@ def main(argv=None):
                    "tuning_seeds": args.seed_list, "noise_seeds": args.noise_seeds,
                    "budget": {"population": settings.ga.population, "generations": settings.ga.generations,
                               "scenarios_per_candidate": settings.n_scenarios, "horizon_s": settings.horizon_s},
-                   "gains": gain_paths, "timings": timings, "device": f"{dev.platform}:{dev.device_kind}",
+                   "gains": gain_paths["ideal"], "gains_twin": gain_paths[twin_label],
+                   "twin_gains_tuned_with": twin_label, "timings": timings, "device": f"{dev.platform}:{dev.device_kind}",
                    "jax": jax.__version__, "drsmc_jax": drsmc_jax.__version__, "host": platform.node(),
                    "plant_backend": arm.backend,
                    "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}

@@ -74,34 +74,43 @@ def _origin(path) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in stem) or "gains"
 
 
-def _provenance(args, cfg, arm, controller, gains) -> dict:
-    """Who made this file from what: controller(s), scenario, joints, gains source, run settings."""
-    return {"controller": controller, "scenario": args.scenario, "joint_names": list(arm.joint_names),
-            "gains": gains, "config_file": args.config or "configs/default.toml", "overrides": list(args.set),
-            "noise_seed": args.seed, "plant_backend": arm.backend, "dt_s": arm.dt,
+def _provenance(run: dict, arm, controller, gains) -> dict:
+    """Who made this file from what: controller(s), scenario, joints, gains source, run settings
+    (`run`: scenario, config_file, overrides, noise_seed)."""
+    return {"controller": controller, "scenario": run["scenario"], "joint_names": list(arm.joint_names),
+            "gains": gains, "config_file": run["config_file"] or "configs/default.toml",
+            "overrides": list(run["overrides"]), "noise_seed": run["noise_seed"], "plant_backend": arm.backend,
+            "dt_s": arm.dt,
             "package_version": drsmc_jax.__version__, "jax": jax.__version__,
             "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
 
 
 def _plot_marks(cfg, scenario: str, arm) -> dict:
     """What the plots mark: torque limits, a step's 2 % band [deg], the disturbance onset [s]."""
-    sc = cfg["scenario"][scenario]
+    sc = cfglib.scenario_spec(cfg, scenario)
     band = None
-    if sc.get("form", "square") in ("square", "smooth_step"):
-        amp = np.broadcast_to(np.asarray(sc.get("amp_deg", 0.0), float), (arm.nj,))
+    if sc.is_step:
+        amp = np.broadcast_to(np.asarray(sc.amp_deg, float), (arm.nj,))
         band = metrics.SETTLING_BAND * np.abs(amp)
-    onset = float(sc.get("dist_t1", 0.0)) if float(sc.get("dist_tq_frac", 0.0)) > 0 else None
+    onset = float(sc.dist_t1) if sc.has_disturbance else None
     return {"rated": np.asarray(arm.rated_torque), "band": band, "onset": onset}
 
 
-def compare(args, cfg, arm, scenario, horizon, sensor) -> dict:
+def compare(cfg, arm, scenario_name: str, *, out, gains_dir=None, seed: int = 0, config_file=None,
+            overrides=()) -> dict:
+    """Every registered controller on `scenario_name` in one batched rollout (gains from
+    <gains_dir>/<controller>.json where present, else the config's); prints the tables,
+    writes the plot and the metrics JSON to `out`. {convention: {controller: metrics}}."""
+    run_info = {"scenario": scenario_name, "config_file": config_file, "overrides": overrides, "noise_seed": seed}
+    scenario, horizon = cfglib.scenario_from_config(cfg, scenario_name, arm, jax.random.PRNGKey(seed))
+    sensor = cfglib.sensor_from_config(cfg)
     names = controllers.names()
     ctrls = tuple(controllers.make(n, arm) for n in names)
     params, sources = [], {}
-    if args.gains_dir and not pathlib.Path(args.gains_dir).is_dir():
-        raise FileNotFoundError(f"--gains-dir: no such folder '{args.gains_dir}'")
+    if gains_dir and not pathlib.Path(gains_dir).is_dir():
+        raise FileNotFoundError(f"--gains-dir: no such folder '{gains_dir}'")
     for c in ctrls:
-        f = pathlib.Path(args.gains_dir) / f"{c.name}.json" if args.gains_dir else None
+        f = pathlib.Path(gains_dir) / f"{c.name}.json" if gains_dir else None
         found = f is not None and f.is_file()
         if f is not None and not found:
             print(f"{c.name}: no {f}, using the config's default gains")
@@ -113,25 +122,25 @@ def compare(args, cfg, arm, scenario, horizon, sensor) -> dict:
     t0 = time.perf_counter()
     tr = jax.block_until_ready(run((jax.numpy.arange(len(ctrls)), tuple(params)), scenario))
     wall = time.perf_counter() - t0
-    sc_cfg = cfg["scenario"][args.scenario]
+    sc_cfg = cfglib.scenario_spec(cfg, scenario_name)
     traces = {n: _member(tr, i) for i, n in enumerate(names)}
     per = {c: {n: evaluate.scenario_metrics(traces[n], sc_cfg, arm.dt, c) for n in names}
            for c in evaluate.CONVENTIONS}
-    print(f"compare on '{args.scenario}' ({horizon} steps, {len(names)} controllers in one batched rollout, "
+    print(f"compare on '{scenario_name}' ({horizon} steps, {len(names)} controllers in one batched rollout, "
           f"{wall:.1f}s incl. compile; means over {arm.nj} joints)")
     print("\n\n".join(evaluate.format_compare_table(per[c], c) for c in evaluate.CONVENTIONS))
-    out = pathlib.Path(args.out)
+    out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    origin = "default" if not args.gains_dir else _origin(pathlib.Path(args.gains_dir).resolve().name + "-dir")
-    png = out / f"compare_{args.scenario}_{origin}.png"
-    src = "config defaults" if not args.gains_dir else f"gains from {args.gains_dir} ({', '.join(sources.values())})"
+    origin = "default" if not gains_dir else _origin(pathlib.Path(gains_dir).resolve().name + "-dir")
+    png = out / f"compare_{scenario_name}_{origin}.png"
+    src = "config defaults" if not gains_dir else f"gains from {gains_dir} ({', '.join(sources.values())})"
     evaluate.plot_compare(png, traces, arm.dt, arm.joint_names,
-                          f"comparison / scenario '{args.scenario}' / {src}",
-                          **_plot_marks(cfg, args.scenario, arm))
-    js = out / f"compare_{args.scenario}_{origin}.json"
+                          f"comparison / scenario '{scenario_name}' / {src}",
+                          **_plot_marks(cfg, scenario_name, arm))
+    js = out / f"compare_{scenario_name}_{origin}.json"
     io_util.write_json_atomic(js, {c: {n: _display(m) for n, m in per[c].items()} for c in evaluate.CONVENTIONS}
                               | _units(per["paper"][names[0]])
-                              | {"provenance": _provenance(args, cfg, arm, list(names), sources)},
+                              | {"provenance": _provenance(run_info, arm, list(names), sources)},
                               reasons=NEVER, indent=1)
     print(f"wrote {png} and {js}")
     return per
@@ -145,7 +154,8 @@ def main(argv=None) -> dict:
         scenario, horizon = cfglib.scenario_from_config(cfg, args.scenario, arm, jax.random.PRNGKey(args.seed))
         sensor = cfglib.sensor_from_config(cfg)
         if args.compare:
-            return compare(args, cfg, arm, scenario, horizon, sensor)
+            return compare(cfg, arm, args.scenario, out=args.out, gains_dir=args.gains_dir, seed=args.seed,
+                           config_file=args.config, overrides=args.set)
         ctrl = controllers.make(args.controller, arm)
         params = load_gains(args.gains, ctrl, arm) if args.gains else cfglib.default_gains(cfg, ctrl, arm.nj, arm)
     except (cfglib.ConfigError, GainsError, FileNotFoundError, ValueError) as exc:
@@ -154,7 +164,7 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     trace = jax.block_until_ready(run(params, scenario))
     wall = time.perf_counter() - t0
-    m = evaluate.both_conventions(trace, cfg["scenario"][args.scenario], arm.dt)
+    m = evaluate.both_conventions(trace, cfglib.scenario_spec(cfg, args.scenario), arm.dt)
     print(f"{args.controller} on '{args.scenario}' ({horizon} steps, {wall:.1f}s incl. compile)"
           f"{'  DIVERGED' if m['raw']['diverged'] else ''}")
     print("\n\n".join(evaluate.format_joint_table(m[c], arm.joint_names, c) for c in evaluate.CONVENTIONS))
@@ -169,7 +179,8 @@ def main(argv=None) -> dict:
                         name=args.controller, **_plot_marks(cfg, args.scenario, arm))
     js = out / f"{args.controller}_{args.scenario}_{origin}.json"
     io_util.write_json_atomic(js, {c: _display(m[c]) for c in evaluate.CONVENTIONS} | _units(m["paper"])
-                              | {"provenance": _provenance(args, cfg, arm, args.controller, gains_src)},
+                              | {"provenance": _provenance({"scenario": args.scenario, "config_file": args.config, "overrides": args.set,
+                                                           "noise_seed": args.seed}, arm, args.controller, gains_src)},
                               reasons=NEVER, indent=1)
     print(f"wrote {png} and {js}")
     return m

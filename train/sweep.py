@@ -39,7 +39,7 @@ import drsmc_jax  # noqa: E402,F401  (sets the CPU XLA flag before JAX starts)
 import numpy as np  # noqa: E402
 
 from drsmc_jax import controllers, io_util  # noqa: E402
-from train import tune_controller, tune_eso  # noqa: E402
+from train import tuning_cli  # noqa: E402
 from train.common import fail  # noqa: E402
 
 
@@ -65,13 +65,10 @@ def main(argv=None):
     rows = []
     for i, ov in enumerate(pts):
         pdir = out / f"point_{i}"
-        argv_i = ["--controller", args.controller, "--out", str(pdir), "--no-progress"]
-        argv_i += sum([["--set", s] for s in args.set + ov], [])
-        if args.config:
-            argv_i += ["--config", args.config]
         print(f"--- point {i}: {' '.join(ov)}")
-        mod = tune_eso if args.stage == "eso" else tune_controller
-        r = mod.main(argv_i)
+        cfg, arm, settings, sharding = tuning_cli.setup(args, overrides=ov)
+        r = tuning_cli.tune_command(args.stage, cfg, arm, settings, sharding, args.controller, out=pdir,
+                                    progress=False)
         row = {"point": i, "overrides": ov, "gains": r["path"],
                "J_default": np.asarray(r["J_default"]).tolist(), "J_tuned": np.asarray(r["J_tuned"]).tolist(),
                "J_tuned_mean": float(np.mean(r["J_tuned"])), "seconds": r["result"].seconds}

@@ -125,8 +125,8 @@ def main(argv=None):
     path = an.save(args.out, res.net, meta)
     print(f"wrote {path}")
     if args.plot:
-        from drsmc_jax.plant import load_arm
-        twin_data = log.joint_names == load_arm().joint_names
+        from drsmc_jax import config as cfglib
+        twin_data = log.joint_names == cfglib.arm_from_config(cfglib.load_config()).joint_names
         # on twin data, show a clean commanded step through the twin's drives (as in Fig. 3)
         plot_validation(args.plot, res.net, twin_step_log() if twin_data else log)
         print(f"wrote {args.plot}")

@@ -32,14 +32,12 @@ import drsmc_jax  # noqa: E402,F401  (sets the CPU XLA flag before JAX starts)
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from drsmc_jax import actuation_net as an  # noqa: E402
 from drsmc_jax import config as cfglib  # noqa: E402
-from drsmc_jax import controllers, evaluate, io_util, tuning  # noqa: E402
+from drsmc_jax import controllers, evaluate, io_util, tune  # noqa: E402
 from drsmc_jax.actuator import ideal  # noqa: E402
 from drsmc_jax.loop import make_rollout  # noqa: E402
 from drsmc_jax.twin import twin_actuator, twin_arm  # noqa: E402
 from train import tuning_cli  # noqa: E402
-from train.common import fail  # noqa: E402
 
 
 def square_run(arm, plant, ctrl, params, actuator, cfg):
@@ -47,7 +45,7 @@ def square_run(arm, plant, ctrl, params, actuator, cfg):
     run = jax.jit(make_rollout(plant, ctrl, T, sensor=cfglib.sensor_from_config(cfg), actuator=actuator,
                                record=("q", "q_ref", "tau")))
     tr = run(params, sc)
-    m = evaluate.scenario_metrics(tr, cfg["scenario"]["square"], arm.dt)
+    m = evaluate.scenario_metrics(tr, cfglib.scenario_spec(cfg, "square"), arm.dt)
     return {k: float(np.mean(evaluate.display_value(k, m[k]))) for k in ("rise_time", "settling_time", "overshoot", "ess")} | {
         "diverged": bool(m["diverged"])}, tr
 
@@ -77,18 +75,16 @@ def plot_transfer(path, traces: dict, dt: float, joint_names) -> None:
 
 def main(argv=None):
     args = build_parser(controllers.names()).parse_args(argv)
-    cfg, arm, settings = tuning_cli.setup(args)
-    try:
-        net = an.load(args.net, arm.nj)
-    except (FileNotFoundError, ValueError) as exc:
-        fail(f"{exc} (train one with train.collect_actuator_data and train.train_actuator)")
-    mlp = an.mlp_actuator(net, arm.rated_torque)
+    cfg, arm, settings, sharding = tuning_cli.setup(args)
+    mlp, mlp_id = tuning_cli.load_actuator(args.net, arm)
     base = tuning_cli.load_base(None, cfg, arm, args.controller)
     tuned = {}
     for tag, act in (("ideal", None), ("mlp", mlp)):
-        st = tuning.law_stage(arm, cfg, args.controller, settings, base, actuator=act, sharding=tuning_cli.SHARDING)
-        r = tuning_cli.run_stage(args, cfg, arm, settings, st, args.controller, f"{args.controller}_{tag}",
-                                 "J_e", base, extra_meta={"actuator": tag})
+        st = tune.law_stage(arm, cfg, args.controller, settings, base, actuator=act, sharding=sharding)
+        r = tuning_cli.run_stage(cfg, arm, settings, st, args.controller, f"{args.controller}_{tag}", "J_e", base,
+                                 out=args.out, resume=args.resume, progress=not args.no_progress, sharding=sharding,
+                                 extra_meta={"actuator": tag}, actuator=act,
+                                 actuator_id=mlp_id if act is not None else "")
         tuned[tag] = r["params"]
     ctrl = controllers.make(args.controller, arm)
     tw = twin_arm(arm)

@@ -22,26 +22,18 @@ def build_parser(names=common.CONTROLLERS):
 if __name__ == "__main__" and common.help_requested():
     build_parser().parse_args()
 
-import pathlib  # noqa: E402
-
 import drsmc_jax  # noqa: E402,F401  (sets the CPU XLA flag before JAX starts)
 
-from drsmc_jax import controllers, tuning  # noqa: E402
+from drsmc_jax import controllers  # noqa: E402
 from train import tuning_cli  # noqa: E402
 
 
 def main(argv=None, stop_after=None):
     args = build_parser(controllers.names()).parse_args(argv)
-    cfg, arm, settings = tuning_cli.setup(args)
-    base_file = args.base
-    eso_file = pathlib.Path(args.out) / f"{args.controller}_eso.json"
-    if base_file is None and eso_file.is_file():
-        base_file = str(eso_file)
-        print(f"using the tuned ESO from {eso_file}")
-    base = tuning_cli.load_base(base_file, cfg, arm, args.controller)
-    stage = tuning.law_stage(arm, cfg, args.controller, settings, base, sharding=tuning_cli.SHARDING)
-    return tuning_cli.run_stage(args, cfg, arm, settings, stage, args.controller, args.controller, "J_e", base,
-                                stop_after=stop_after, extra_meta={"base": base_file})
+    cfg, arm, settings, sharding = tuning_cli.setup(args)
+    return tuning_cli.tune_command("controller", cfg, arm, settings, sharding, args.controller, out=args.out,
+                                   base_file=args.base, resume=args.resume, progress=not args.no_progress,
+                                   stop_after=stop_after)
 
 
 if __name__ == "__main__":

@@ -22,17 +22,15 @@ if __name__ == "__main__" and common.help_requested():
 
 import drsmc_jax  # noqa: E402,F401  (sets the CPU XLA flag before JAX starts)
 
-from drsmc_jax import tuning  # noqa: E402
 from train import tuning_cli  # noqa: E402
 
 
 def main(argv=None, stop_after=None):
     args = build_parser().parse_args(argv)
-    cfg, arm, settings = tuning_cli.setup(args)
-    base = tuning_cli.load_base(args.base, cfg, arm, args.controller)
-    stage = tuning.eso_stage(arm, cfg, args.controller, settings, base, sharding=tuning_cli.SHARDING)
-    return tuning_cli.run_stage(args, cfg, arm, settings, stage, args.controller, f"{args.controller}_eso", "J",
-                                base, stop_after=stop_after)
+    cfg, arm, settings, sharding = tuning_cli.setup(args)
+    return tuning_cli.tune_command("eso", cfg, arm, settings, sharding, args.controller, out=args.out,
+                                   base_file=args.base, resume=args.resume, progress=not args.no_progress,
+                                   stop_after=stop_after)
 
 
 if __name__ == "__main__":

@@ -1,15 +1,15 @@
-"""Shared driver of train.tune_eso, train.tune_controller, train.pipeline and train.sweep."""
+"""What train.tune_eso, train.tune_controller, train.pipeline, train.sweep and
+train.transfer share: settings from the command line, the summary they print
+and the gains file they write. The tuning itself is drsmc_jax.tune."""
 from __future__ import annotations
 
-import json
 import pathlib
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from drsmc_jax import config as cfglib
-from drsmc_jax import controllers, tuning
+from drsmc_jax import controllers, tune
 from drsmc_jax.gains import GainsError, load_gains, save_gains
 from train.common import fail, tuning_parser
 
@@ -17,25 +17,21 @@ from train.common import fail, tuning_parser
 parser = tuning_parser
 
 
-SHARDING = None  # population sharding over all devices, set by setup()
-
-
-def setup(args):
-    """Config, arm and settings; with several devices (or hosts, --distributed) the
-    population is sharded over all of them."""
-    global SHARDING
+def setup(args, overrides=None):
+    """(config, arm, settings, sharding) from --config and --set (plus `overrides`); with
+    several devices (or hosts, --distributed) the population is sharded over all of them."""
     if getattr(args, "distributed", False):
         jax.distributed.initialize()
     try:
-        cfg = cfglib.load_config(args.config, args.set)
+        cfg = cfglib.load_config(args.config, list(args.set) + list(overrides or ()))
         arm = cfglib.arm_from_config(cfg)
-        settings = tuning.settings_from_config(cfg)
-        SHARDING = tuning.population_sharding(settings.ga.population)
+        settings = tune.settings_from_config(cfg)
+        sharding = tune.population_sharding(settings.ga.population)
     except (cfglib.ConfigError, FileNotFoundError, ValueError) as exc:
         fail(str(exc))
-    if SHARDING is not None:
-        print(f"population sharded over {len(SHARDING.device_set)} devices")
-    return cfg, arm, settings
+    if sharding is not None:
+        print(f"population sharded over {len(sharding.device_set)} devices")
+    return cfg, arm, settings, sharding
 
 
 def load_base(path, cfg, arm, controller):
@@ -48,8 +44,17 @@ def load_base(path, cfg, arm, controller):
     return cfglib.default_gains(cfg, ctrl, arm.nj, arm)
 
 
-def _one(params):
-    return jax.tree_util.tree_map(lambda v: jnp.asarray(v)[None], params)
+def load_actuator(path, arm):
+    """(the learned actuation network as the actuator block, a hash of its file) from
+    train.train_actuator's .npz; a clear error when missing or for another arm."""
+    import hashlib
+    from drsmc_jax import actuation_net as an
+    try:
+        net = an.load(path, arm.nj)
+    except (FileNotFoundError, ValueError) as exc:
+        fail(f"{exc} (train one with train.collect_actuator_data and train.train_actuator)")
+    digest = hashlib.sha256(pathlib.Path(path).read_bytes()).hexdigest()[:16]
+    return an.mlp_actuator(net, arm.rated_torque), digest
 
 
 def summary_table(names, before, after, label: str) -> str:
@@ -62,91 +67,88 @@ def summary_table(names, before, after, label: str) -> str:
     return "\n".join(rows)
 
 
-def closed_loop_evaluate(cfg, arm, settings, stage: tuning.Stage, controller: str, actuator=None):
-    """J_e on the fixed validation scenarios (params with (P, nj) leaves -> (P, nj)):
-    the law stage's own scorer, or one built for an ESO stage, so every tuning
-    command is judged by the controller it returns, in closed loop."""
-    if stage.name == "law":
-        return stage.evaluate
-    return tuning.law_stage(arm, cfg, controller, settings, stage.base, actuator=actuator,
-                            sharding=SHARDING).evaluate
-
-
-# settings that change how a run is computed or reported, not what the GA finds
-_NOT_RESULT = ("tune.checkpoint_every", "tune.eval_chunk", "tune.unroll", "tune.refine_steps", "tune.refine_lr",
-               "tune.refine_scenarios", "tune.refine_td_eps", "tune.refine_phi_min")
-
-
-def run_provenance(cfg, arm, base, actuator=None) -> dict:
-    """What a GA checkpoint's genes depend on beyond the stage: the whole config (but for
-    the fields in _NOT_RESULT), the arm model and the start gains."""
-    c = {k: v for k, v in tuning.flatten(cfg).items() if k not in _NOT_RESULT}
-    return {"config": c, "arm_model": str(arm.path), "plant_backend": arm.backend,
-            "actuator": "ideal" if actuator is None else "given",
-            "start": {f: np.asarray(getattr(base, f)).tolist() for f in base._fields}}
-
-
-def run_stage(args, cfg, arm, settings, stage: tuning.Stage, controller: str, tag: str, label: str,
-              base, *, stop_after=None, extra_meta=None, actuator=None) -> dict:
-    """GA (+ optional refinement) on `stage`, then the closed-loop guard: the result is
-    scored under J_e on the validation scenarios against `base` and never worse on any
-    joint. Writes <out>/<tag>.json. Returns a result dict."""
-    out = pathlib.Path(args.out)
-    ckpt = out / f"{tag}.ckpt.npz"
-    seeds = [tuning.encode(stage.space, base)]
-    try:
-        res = tuning.run_search(stage, settings, nj=arm.nj, seeds=seeds, ckpt=ckpt, resume=args.resume,
-                                progress=not args.no_progress, fingerprint_extra=f"{tag}:{controller}",
-                                stop_after=stop_after, sharding=SHARDING,
-                                provenance=run_provenance(cfg, arm, base, actuator))
-    except (FileNotFoundError, ValueError) as exc:
-        fail(str(exc))
-    if res.generations_run < settings.ga.generations:
-        print(f"stopped after {res.generations_run} generations; checkpoint at {ckpt} (rerun with --resume)")
-        return {"stopped": True, "generations_run": res.generations_run}
-    genes = tuning.select(stage, res, start_genes=seeds[0])
-    decode = lambda g: tuning.assemble(base, stage.space, stage.space.decode(jnp.asarray(g)))
-    candidates = {"GA pick": decode(genes)}
-    refined = None
-    if settings.refine_steps > 0:
-        g2, l0, l1 = tuning.refine(stage, genes, settings, progress=not args.no_progress)
-        refined = {"check_before_per_joint": l0.tolist(), "check_after_per_joint": l1.tolist(),
-                   "steps": settings.refine_steps}
-        print(f"gradient refinement ({settings.refine_steps} steps, kept per joint where the exact "
-              f"{label} of {settings.n_val_scenarios} check scenarios fell): mean {np.mean(l0):.5g} -> "
-              f"{np.mean(l1):.5g}")
-        candidates["GA pick + gradient refinement"] = decode(g2)
-    evaluate = closed_loop_evaluate(cfg, arm, settings, stage, controller, actuator)
-    g = tuning.guard(evaluate, base, candidates, mix_fields=stage.space.names)
-    tuned = g.params
-    if evaluate is stage.evaluate:  # a law stage: its own objective is the guard's J_e
-        J_def, J_tun = g.J_start, g.J_kept
-    else:  # the stage's own objective (J)
-        J_def, J_tun = (np.asarray(stage.evaluate(_one(p)))[0] for p in (base, tuned))
+def write_result(out, tag: str, controller: str, label: str, arm, cfg, settings, stage: tune.Stage,
+                 r: tune.TuneResult, extra_meta=None) -> dict:
+    """Print the stage's summary and write <out>/<tag>.json; the result as a dict."""
     ctrl = controllers.make(controller, arm)
+    tuned = jax.tree_util.tree_map(np.asarray, r.params)
     try:
-        ctrl.check(jax.tree_util.tree_map(np.asarray, tuned))
+        ctrl.check(tuned)
     except ValueError as exc:
         fail(f"tuned gains failed their own check: {exc}")
+    res, g = r.search, r.guard
+    if r.refinement is not None:
+        print(f"gradient refinement ({settings.refine_steps} steps, kept per joint where the exact "
+              f"{label} of {settings.n_val_scenarios} check scenarios fell): mean "
+              f"{np.mean(r.refinement['check_before_per_joint']):.5g} -> "
+              f"{np.mean(r.refinement['check_after_per_joint']):.5g}")
     print(f"{tag}: {settings.ga.population} x {settings.ga.generations} generations, "
           f"{settings.n_scenarios} scenarios/candidate, {res.seconds:.1f}s, "
           f"{res.evals_per_s:,.0f} candidate-evaluations/s")
     if label != "J_e":
         print(f"stage objective {label} on the validation scenarios (lower is better):")
-        print(summary_table(arm.joint_names, J_def, J_tun, label))
+        print(summary_table(arm.joint_names, r.J_stage_start, r.J_stage_kept, label))
     print(f"closed-loop guard, J_e ({settings.law_w.errors} errors) on {settings.n_val_scenarios} validation "
           f"scenarios: kept the {g.label}")
     print(summary_table(arm.joint_names, g.J_start, g.J_kept, "J_e"))
     meta = {"config": cfg, "seed": settings.seed, "stage": tag, "generations": settings.ga.generations,
             "population": settings.ga.population, "seconds": res.seconds, "evals_per_s": res.evals_per_s,
             "tuned_fields": list(stage.space.names), **(extra_meta or {})}
-    objective = {"name": label, "per_joint": J_tun.tolist(), "default_per_joint": J_def.tolist(),
-                 "history_best": res.history.tolist(), "refinement": refined,
+    objective = {"name": label, "per_joint": r.J_stage_kept.tolist(), "default_per_joint": r.J_stage_start.tolist(),
+                 "history_best": res.history.tolist(), "refinement": r.refinement,
                  "closed_loop": {"name": "J_e", "errors": settings.law_w.errors, "kept": g.label,
                                  "start_per_joint": g.J_start.tolist(), "tuned_per_joint": g.J_kept.tolist(),
                                  "candidates": {k: v.tolist() for k, v in g.table.items()}}}
-    path = save_gains(out / f"{tag}.json", ctrl, jax.tree_util.tree_map(np.asarray, tuned), arm.joint_names,
-                      objective=objective, meta=meta)
+    path = save_gains(pathlib.Path(out) / f"{tag}.json", ctrl, tuned, arm.joint_names, objective=objective,
+                      meta=meta)
     print(f"wrote {path}")
-    return {"path": str(path), "J_default": J_def, "J_tuned": J_tun, "params": tuned, "result": res,
-            "guard": g}
+    return {"path": str(path), "J_default": r.J_stage_start, "J_tuned": r.J_stage_kept, "params": r.params,
+            "result": res, "guard": g}
+
+
+def stopped_note(r: tune.TuneResult, ckpt) -> dict:
+    """What a run stopped by stop_after returns (its checkpoint is left to resume)."""
+    print(f"stopped after {r.search.generations_run} generations; checkpoint at {ckpt} (rerun with --resume)")
+    return {"stopped": True, "generations_run": r.search.generations_run}
+
+
+def run_stage(cfg, arm, settings, stage: tune.Stage, controller: str, tag: str, label: str, base, *, out,
+              resume: bool = False, progress: bool = True, sharding=None, stop_after=None, extra_meta=None,
+              actuator=None, actuator_id: str = "") -> dict:
+    """tune.tune on `stage` from `base` (guarded in closed loop under J_e), then write
+    <out>/<tag>.json. Bad settings or a refused resume end the command with the reason."""
+    ckpt = pathlib.Path(out) / f"{tag}.ckpt.npz"
+    try:
+        closed = tune.closed_loop_evaluate(arm, cfg, settings, stage, controller, actuator, sharding)
+        r = tune.tune(stage, settings, start=base, nj=arm.nj, closed_loop=closed, checkpoint=ckpt, resume=resume,
+                      sharding=sharding, progress=progress, fingerprint_extra=f"{tag}:{controller}",
+                      provenance=tune.run_provenance(cfg, arm, base, actuator, actuator_id),
+                      stop_after=stop_after)
+    except (FileNotFoundError, ValueError) as exc:
+        fail(str(exc))
+    if r.stopped:
+        return stopped_note(r, ckpt)
+    return write_result(out, tag, controller, label, arm, cfg, settings, stage, r, extra_meta)
+
+
+def tune_command(kind: str, cfg, arm, settings, sharding, controller: str, *, out, base_file=None,
+                 resume: bool = False, progress: bool = True, stop_after=None) -> dict:
+    """train.tune_eso (kind "eso": the ESO under J) or train.tune_controller (kind
+    "controller": the law under J_e, from <out>/<c>_eso.json when it exists)."""
+    if kind == "controller" and base_file is None:
+        eso_file = pathlib.Path(out) / f"{controller}_eso.json"
+        if eso_file.is_file():
+            base_file = str(eso_file)
+            print(f"using the tuned ESO from {eso_file}")
+    base = load_base(base_file, cfg, arm, controller)
+    try:
+        if kind == "eso":
+            stage = tune.eso_stage(arm, cfg, controller, settings, base, sharding=sharding)
+            tag, label, meta = f"{controller}_eso", "J", None
+        else:
+            stage = tune.law_stage(arm, cfg, controller, settings, base, sharding=sharding)
+            tag, label, meta = controller, "J_e", {"base": base_file}
+    except (cfglib.ConfigError, ValueError) as exc:
+        fail(str(exc))
+    return run_stage(cfg, arm, settings, stage, controller, tag, label, base, out=out, resume=resume,
+                     progress=progress, sharding=sharding, stop_after=stop_after, extra_meta=meta)

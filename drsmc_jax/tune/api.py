@@ -1,0 +1,140 @@
+"""The tuning API: one stage searched, selected, refined and guarded (`tune`), and
+the design process of Sec. 3.1 for one controller (`pipeline`).
+
+Nothing here parses arguments or writes gains files; the entry points in train/
+do that with what these return. Bad settings raise ValueError (ConfigError) or
+FileNotFoundError naming the problem."""
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+from typing import Callable, NamedTuple
+
+import jax
+import numpy as np
+
+from drsmc_jax import controllers
+from drsmc_jax.tune.gradient import refine
+from drsmc_jax.tune.search import GAResult, flatten, run_search
+from drsmc_jax.tune.selection import GuardResult, guard, select
+from drsmc_jax.tune.settings import TuneSettings
+from drsmc_jax.tune.space import encode, stage_params
+from drsmc_jax.tune.stages import Stage, eso_stage, law_stage
+
+HAS_ESO = ("ladrc", "drsmc")
+
+# settings that change how a run is computed or reported, not what the search finds
+NOT_RESULT = ("tune.checkpoint_every", "tune.eval_chunk", "tune.unroll", "tune.refine_steps", "tune.refine_lr",
+              "tune.refine_scenarios", "tune.refine_td_eps", "tune.refine_phi_min")
+
+
+class TuneResult(NamedTuple):
+    params: object  # the kept gains ((nj,) leaves): never worse than the start on any joint
+    guard: GuardResult | None  # closed-loop J_e of the start, the kept gains and every candidate
+    J_stage_start: np.ndarray | None  # (nj,) the stage's own objective (J or J_e), validation draw
+    J_stage_kept: np.ndarray | None
+    search: GAResult
+    refinement: dict | None  # exact check-draw J before / after, steps
+    stopped: bool  # stop_after ended the search early (resume from the checkpoint)
+
+
+def run_provenance(cfg: dict, arm, start, actuator=None, actuator_id: str = "") -> dict:
+    """What a checkpoint's genes depend on beyond the stage: the whole config (but for
+    NOT_RESULT), the arm model, the actuator (`actuator_id`: e.g. a hash of the network's
+    weights) and the start gains."""
+    c = {k: v for k, v in flatten(cfg).items() if k not in NOT_RESULT}
+    return {"config": c, "arm_model": str(arm.path), "plant_backend": arm.backend,
+            "actuator": "ideal" if actuator is None else getattr(actuator, "name", "given"),
+            "actuator_id": actuator_id,
+            "start": {f: np.asarray(getattr(start, f)).tolist() for f in start._fields}}
+
+
+def closed_loop_evaluate(arm, cfg: dict, settings: TuneSettings, stage: Stage, controller: str,
+                         actuator=None, sharding=None):
+    """J_e on the fixed validation scenarios (params with (P, nj) leaves -> (P, nj)): the
+    law stage's own scorer, or one built for an ESO stage, so every stage is judged by
+    the controller it returns, in closed loop."""
+    if stage.name == "law":
+        return stage.evaluate
+    return law_stage(arm, cfg, controller, settings, stage.base, actuator=actuator, sharding=sharding).evaluate
+
+
+def _one(params):
+    return jax.tree_util.tree_map(lambda v: np.asarray(v)[None], params)
+
+
+def tune(stage: Stage, settings: TuneSettings, *, start, nj: int, closed_loop: Callable | None = None,
+         checkpoint: pathlib.Path | None = None, resume: bool = False, sharding=None, progress: bool = True,
+         fingerprint_extra: str = "", provenance: dict | None = None, stop_after: int | None = None) -> TuneResult:
+    """Search `stage` from `start` (settings.optimizer), pick on the validation draw, refine
+    (settings.refine_steps), then guard: score the start and every candidate in closed loop
+    (`closed_loop`, default stage.evaluate) and keep the best that is no worse on any joint."""
+    seed = encode(stage.space, start)
+    res = run_search(stage, settings, nj=nj, seeds=[seed], ckpt=checkpoint, resume=resume, progress=progress,
+                     fingerprint_extra=fingerprint_extra, stop_after=stop_after, sharding=sharding,
+                     provenance=provenance)
+    if res.generations_run < settings.ga.generations:
+        return TuneResult(start, None, None, None, res, None, True)
+    genes = select(stage, res, start_genes=seed)
+    candidates = {"GA pick" if settings.optimizer == "ga" else f"{settings.optimizer.upper()} pick":
+                  stage_params(stage, genes)}
+    refined = None
+    if settings.refine_steps > 0:
+        g2, l0, l1 = refine(stage, genes, settings, progress=progress)
+        refined = {"check_before_per_joint": l0.tolist(), "check_after_per_joint": l1.tolist(),
+                   "steps": settings.refine_steps}
+        candidates[f"{next(iter(candidates))} + gradient refinement"] = stage_params(stage, g2)
+    evaluate = closed_loop or stage.evaluate
+    g = guard(evaluate, start, candidates, mix_fields=stage.space.names)
+    if evaluate is stage.evaluate:
+        J0, J1 = g.J_start, g.J_kept
+    else:
+        J0, J1 = (np.asarray(stage.evaluate(_one(p)))[0] for p in (start, g.params))
+    return TuneResult(g.params, g, J0, J1, res, refined, False)
+
+
+def joint_bounds(cfg: dict, controller: str) -> dict:
+    """The fine-tune's search space: the ESO's bounds (where the law has one) and the law's."""
+    b = cfg["tune"]["bounds"]
+    return {**b.get(f"eso_{controller}", {}), **b[controller]}
+
+
+def pipeline(arm, cfg: dict, controller: str, settings: TuneSettings, *, start=None, sharding=None,
+             actuator=None, actuator_id: str = "", checkpoint_dir: pathlib.Path | None = None, resume: bool = False,
+             progress: bool = True, on_stage: Callable | None = None) -> dict:
+    """Sec. 3.1 for one controller: the ESO under J (laws with one), the law under J_e with
+    that ESO, then a joint fine-tune of both under J_e (generations // 3, at least 2).
+    `actuator` (e.g. the learned actuation network) is in the loop of the law and fine-tune
+    stages and of every guard; the ESO stage replays ideal-actuator excitation (the
+    fine-tune then co-tunes the observer with the actuator in the loop).
+    Each stage starts from the one before and is guarded against it. `on_stage(tag,
+    stage, settings, result)` is called after each (to write its gains before the next
+    starts). Returns {tag: TuneResult}; tags "<c>_eso", "<c>_law", "<c>"."""
+    ctrl = controllers.make(controller, arm)
+    from drsmc_jax.config import default_gains
+    base = default_gains(cfg, ctrl, arm.nj, arm) if start is None else start
+    fine = dataclasses.replace(settings, ga=settings.ga._replace(generations=max(2, settings.ga.generations // 3)))
+    plan = []
+    if controller in HAS_ESO:
+        plan.append((f"{controller}_eso", settings, lambda b: eso_stage(arm, cfg, controller, settings, b,
+                                                                          sharding=sharding)))
+    plan.append((f"{controller}_law", settings, lambda b: law_stage(arm, cfg, controller, settings, b,
+                                                                      sharding=sharding, actuator=actuator)))
+    plan.append((controller, fine, lambda b: law_stage(arm, cfg, controller, fine, b, sharding=sharding,
+                                                        actuator=actuator, bounds=joint_bounds(cfg, controller),
+                                                        table="joint")))
+    out = {}
+    for tag, st_settings, make in plan:
+        st = make(base)
+        closed = closed_loop_evaluate(arm, cfg, st_settings, st, controller, actuator, sharding)
+        ckpt = None if checkpoint_dir is None else pathlib.Path(checkpoint_dir) / f"{tag}.ckpt.npz"
+        r = tune(st, st_settings, start=base, nj=arm.nj, closed_loop=closed, checkpoint=ckpt, resume=resume,
+                 sharding=sharding, progress=progress, fingerprint_extra=f"{tag}:{controller}",
+                 provenance=run_provenance(cfg, arm, base, actuator, actuator_id))
+        out[tag] = r
+        if on_stage is not None:
+            on_stage(tag, st, st_settings, r)
+        if r.stopped:
+            break
+        base = r.params
+    return out

@@ -1,0 +1,102 @@
+"""Choosing the tuned gains on the validation scenarios, and the closed-loop guard."""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from drsmc_jax.tune.search import GAResult
+from drsmc_jax.tune.space import stage_params
+from drsmc_jax.tune.stages import Stage
+
+
+def log_score(J) -> np.ndarray:
+    """(m, nj) objectives -> (m,) sum over joints of log J (scale-free across joints);
+    inf where any joint is non-finite or not positive."""
+    J = np.asarray(J)
+    return np.where(np.all(np.isfinite(J) & (J > 0), axis=-1), np.sum(np.log(np.maximum(J, 1e-300)), axis=-1),
+                    np.inf)
+
+
+def select(stage: Stage, result: GAResult, *, top: int = 8, hall: int = 16, start_genes=None):
+    """The tuned genes (nj, d), chosen on the fixed validation scenarios.
+
+    Candidates: the final population's `top` members per joint, the last `hall`
+    generations' bests and the starting gains. Each joint's best is assembled
+    into one set; because the joints are simulated together (a coupled arm),
+    that set is scored again as a whole, beside every candidate as it stands.
+    The pick is the lowest sum over joints of log J among the sets that are no
+    worse than the start on any joint (the start itself qualifies), so a noisy
+    training draw or an unlucky assembly never returns worse gains than the start.
+    """
+    f = np.where(np.isfinite(result.fitness), result.fitness, np.inf)
+    order = np.argsort(f, axis=0)[:top]  # (top, nj) member indices per joint
+    cand = [np.take_along_axis(result.genes, order[:, :, None], axis=0), result.hall[-hall:]]
+    if start_genes is not None:
+        cand.append(np.asarray(start_genes)[None])
+    cand = np.concatenate(cand, axis=0)  # (m, nj, d)
+
+    def score(genes, spare_last=False):
+        params = stage_params(stage, genes)
+        J = np.asarray(stage.evaluate(params))
+        ok = stage.feasible(params)
+        if ok is not None:
+            ok = np.array(ok)
+            if spare_last:  # the start is scored as it is, feasible or not
+                ok[-1] = True
+            J = np.where(ok, J, np.inf)
+        return np.where(np.isfinite(J), J, np.inf)
+
+    J = score(cand, spare_last=start_genes is not None)
+    assembled = cand[np.argmin(J, axis=0), np.arange(cand.shape[1])]
+    pool = np.concatenate([assembled[None], cand], axis=0)
+    Jp = np.concatenate([score(assembled[None]), J], axis=0)  # (m + 1, nj)
+    logsum = log_score(Jp)
+    if start_genes is not None:
+        no_worse = np.all(Jp <= Jp[-1] * (1 + 1e-9), axis=1)  # pool[-1] is the start
+        logsum = np.where(no_worse, logsum, np.inf)
+    return pool[int(np.argmin(logsum))]
+
+
+def _stack(params_list):
+    return jax.tree_util.tree_map(lambda *v: jnp.stack([jnp.asarray(x) for x in v]), *params_list)
+
+
+class GuardResult(NamedTuple):
+    params: object  # the gains to keep ((nj,) leaves)
+    label: str  # which candidate they are
+    J_start: np.ndarray  # (nj,) closed-loop J_e of the start on the validation scenarios
+    J_kept: np.ndarray  # (nj,) the same for the kept gains
+    table: dict  # label -> (nj,) J_e of every candidate scored
+
+
+def guard(evaluate, start, candidates: dict, mix_fields=None) -> GuardResult:
+    """Never return worse gains than the start: score the start, every candidate
+    and (with `mix_fields`) each candidate's per-joint mix with the start (its
+    `mix_fields` taken only on the joints where it helps) in closed loop under
+    J_e (`evaluate`: params with (P, nj) leaves -> (P, nj), on the fixed
+    validation scenarios). Among those no worse than the start on any joint,
+    the one with the least sum of log J_e; the start itself qualifies."""
+    labels = ["start"] + list(candidates)
+    plist = [start] + list(candidates.values())
+    J = np.asarray(evaluate(_stack(plist)))
+    J = np.where(np.isfinite(J), J, np.inf)
+    if mix_fields:
+        mixes = {}
+        for lab, p, Jc in zip(labels[1:], plist[1:], J[1:]):
+            keep = Jc <= J[0]
+            if keep.any() and not keep.all():
+                mixes[f"{lab} on joints {(np.flatnonzero(keep) + 1).tolist()}, start elsewhere"] = start._replace(
+                    **{f: jnp.where(keep, jnp.asarray(getattr(p, f)), jnp.asarray(getattr(start, f)))
+                       for f in mix_fields})
+        if mixes:
+            Jm = np.asarray(evaluate(_stack(list(mixes.values()))))
+            J = np.concatenate([J, np.where(np.isfinite(Jm), Jm, np.inf)], 0)
+            labels += list(mixes)
+            plist += list(mixes.values())
+    ok = np.all(J <= J[0] * (1 + 1e-9), axis=1)  # the joints are coupled: every joint must hold
+    score = np.where(ok, log_score(J), np.inf)
+    i = int(np.argmin(score)) if np.any(np.isfinite(score)) else 0
+    return GuardResult(plist[i], labels[i], J[0], J[i], dict(zip(labels, J)))

@@ -1,0 +1,118 @@
+"""Tuning settings from [tune] and the training scenarios (end of Sec. 3.1)."""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from drsmc_jax import ga, objectives, optim, signals
+from drsmc_jax.config import ConfigError
+from drsmc_jax.loop import Scenario
+
+
+class TrainDist(NamedTuple):
+    """[tune.train]: the training scenarios' ranges."""
+    amp_deg: tuple  # (lo, hi) [deg]
+    freq: tuple  # (lo, hi) [Hz]
+    forms: tuple  # reference forms drawn from
+    dist_prob: float  # share of scenarios with an Eq. 29 disturbance
+    dist_frac_max: float  # its level, up to this fraction of rated torque
+    dist_freq: tuple  # (lo, hi) [Hz]
+
+
+def sample_scenarios(key, S: int, arm, q0, td: TrainDist, horizon_s: float) -> Scenario:
+    """S training scenarios: varied references (end of Sec. 3.1), Eq. 29 disturbances
+    on a random subset (random level up to dist_frac_max of rated torque, frequency,
+    start), and fresh sensor-noise keys."""
+    kr, kd1, kd2, kd3, kd4, kn = jax.random.split(key, 6)
+    nj = arm.nj
+    dtype = jnp.zeros(0).dtype
+    ref = signals.random_references(kr, S, nj, td.amp_deg, td.freq, td.forms)
+    ref = ref._replace(offset=ref.offset + jnp.asarray(q0, dtype))
+    on = jax.random.bernoulli(kd1, td.dist_prob, (S, 1))
+    frac = jax.random.uniform(kd2, (S, nj), dtype, 0.0, td.dist_frac_max)
+    tq = jnp.where(on, frac, 0.0) * jnp.asarray(arm.rated_torque, dtype)
+    fr = jax.random.uniform(kd3, (S, 1), dtype, *td.dist_freq) * jnp.ones((S, nj), dtype)
+    t1 = jax.random.uniform(kd4, (S,), dtype, 0.2 * horizon_s, 0.6 * horizon_s)
+    z1 = jnp.zeros((S, nj, 1), dtype)
+    dist = signals.Disturbance(tq=tq, freq=fr, t1=t1, const=jnp.zeros((S, nj), dtype),
+                               ms_amp=z1, ms_freq=z1, ms_phase=z1)
+    return Scenario(ref, dist, jax.random.split(kn, S), jnp.broadcast_to(jnp.asarray(q0, dtype), (S, nj)))
+
+
+# ---------------------------------------------------------------- settings
+@dataclasses.dataclass(frozen=True)
+class TuneSettings:
+    seed: int
+    ga: ga.GAConfig
+    n_scenarios: int
+    n_val_scenarios: int
+    horizon_s: float
+    checkpoint_every: int
+    refine_steps: int
+    refine_lr: float
+    refine_scenarios: int
+    refine_td_eps: float
+    refine_phi_min: float
+    eval_chunk: int  # candidates per vectorised chunk (0: the whole local population)
+    train: TrainDist
+    eso_w: objectives.ESOWeights
+    law_w: objectives.LawWeights
+    unroll: int  # lax.scan unroll of the rollouts (steps per loop iteration)
+    bl_gain_max: float  # bound of dt (k + xi / phi) for sliding-mode candidates (0: none)
+    eso_dist_bw_min: tuple  # ((controller, floor of the observer's beta3 / beta2 [rad/s]), ...)
+    optimizer: str  # population optimiser: "ga" (the paper's) or "cma" (CMA-ES, drsmc_jax.optim)
+    cma_std: float  # CMA-ES initial step size in gene units
+
+    def eso_floor(self, controller: str) -> float:
+        """The observer floor of `controller` (beta3 / beta2, rad/s; 0: none)."""
+        return dict(self.eso_dist_bw_min).get(controller, 0.0)
+
+
+def settings_from_config(cfg: dict) -> TuneSettings:
+    t = cfg["tune"]
+    try:
+        gcfg = ga.GAConfig(population=int(t["population"]), islands=int(t["islands"]), elite=int(t["elite"]),
+                           crossover_fraction=float(t["crossover_fraction"]),
+                           migration_fraction=float(t["migration_fraction"]),
+                           migration_interval=int(t["migration_interval"]), tournament=int(t["tournament"]),
+                           mutation_scale=float(t["mutation_scale"]), mutation_shrink=float(t["mutation_shrink"]),
+                           generations=int(t["generations"]))
+        ga.check_config(gcfg)
+        tr = t["train"]
+        train = TrainDist(tuple(tr["amp_deg"]), tuple(tr["freq"]), tuple(tr["forms"]), float(tr["dist_prob"]),
+                          float(tr["dist_frac_max"]), tuple(tr["dist_freq"]))
+        for f in train.forms:
+            if f not in signals.FORMS:
+                raise ValueError(f"tune.train.forms: unknown form {f!r}; choose from {sorted(signals.FORMS)}")
+        s = TuneSettings(
+            seed=int(t["seed"]), ga=gcfg, n_scenarios=int(t["n_scenarios"]), n_val_scenarios=int(t["n_val_scenarios"]),
+            horizon_s=float(t["horizon_s"]), checkpoint_every=int(t["checkpoint_every"]),
+            refine_steps=int(t["refine_steps"]), refine_lr=float(t["refine_lr"]),
+            refine_scenarios=int(t["refine_scenarios"]), refine_td_eps=float(t["refine_td_eps"]),
+            refine_phi_min=float(t["refine_phi_min"]), eval_chunk=int(t["eval_chunk"]), train=train,
+            eso_w=objectives.ESOWeights(**{k: float(v) for k, v in t["eso_weights"].items()}),
+            law_w=objectives.LawWeights(**{k: (str(v) if k == "errors" else float(v))
+                                           for k, v in t["law_weights"].items()}),
+            unroll=int(t["unroll"]), bl_gain_max=float(t["bl_gain_max"]),
+            eso_dist_bw_min=tuple((str(k), float(v)) for k, v in t["eso_dist_bw_min"].items()),
+            optimizer=str(t["optimizer"]), cma_std=float(t["cma_std"]))
+        objectives.check_errors(s.law_w)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"config [tune]: {exc}") from exc
+    if s.n_scenarios < 1 or s.n_val_scenarios < 1 or s.horizon_s <= 0 or s.unroll < 1:
+        raise ConfigError("config [tune]: n_scenarios, n_val_scenarios, unroll >= 1 and horizon_s > 0 required")
+    if s.optimizer not in optim.OPTIMIZERS:
+        raise ConfigError(f"config field 'tune.optimizer' must be one of {list(optim.OPTIMIZERS)}, "
+                          f"got {s.optimizer!r}")
+    if not 0 < s.cma_std <= 1:
+        raise ConfigError(f"config field 'tune.cma_std' must be in (0, 1] (gene units), got {s.cma_std}")
+    if s.bl_gain_max < 0:
+        raise ConfigError(f"config field 'tune.bl_gain_max' must be >= 0, got {s.bl_gain_max}")
+    for k, v in s.eso_dist_bw_min:
+        if k not in ("ladrc", "drsmc") or v < 0:
+            raise ConfigError(f"config field 'tune.eso_dist_bw_min.{k}' must name a law with an ESO "
+                              f"(ladrc, drsmc) and be >= 0, got {v}")
+    return s

@@ -1,0 +1,226 @@
+"""The two stages of Sec. 3.1 as scorers over genes.
+
+ESO stage. By the separation principle the observer is tuned on the response
+of the arm under a simple excitation controller (PID): the excitation
+rollouts are simulated once per generation, and every ESO candidate replays
+them (measured angle and torque in, true states to score against). No plant
+simulation per candidate.
+
+Law stage. Every candidate is simulated in closed loop on `n_scenarios`
+training scenarios (amplitude, form, disturbance and noise seed), redrawn
+every generation; J_e is accumulated inside the scan.
+"""
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from drsmc_jax import controllers, eso as eso_lib, ga, objectives
+from drsmc_jax.config import ConfigError, default_gains, q0_from_config, sensor_from_config
+from drsmc_jax.linalg import spd_solve
+from drsmc_jax.loop import make_rollout
+from drsmc_jax.nominal import make_nominal
+from drsmc_jax.tune.settings import TuneSettings, sample_scenarios
+from drsmc_jax.tune.space import _feasible, assemble, space_for
+
+
+def chunked(score_fn, chunk: int):
+    """score_fn(genes (n, nj, d), data) -> (n, nj), applied in lax.map over chunks of
+    `chunk` candidates (0: all at once), which bounds memory for big populations."""
+    def run(genes, data):
+        n = genes.shape[0]
+        c = n if chunk <= 0 else min(chunk, n)
+        if n % c:
+            raise ValueError(f"{n} candidates per device do not split into chunks of {c} (tune.eval_chunk)")
+        if chunk <= 0:
+            return score_fn(genes, data)
+        out = jax.lax.map(lambda g: score_fn(g, data), genes.reshape((n // c, c) + genes.shape[1:]))
+        return out.reshape((n,) + out.shape[2:])
+    return run
+
+
+def distribute(score_fn, sharding):
+    """Run score_fn(genes, data) on each device's slice of the population (shard_map);
+    data is replicated. Without a sharding, plain jit."""
+    if sharding is None:
+        return jax.jit(score_fn)
+    from jax.sharding import PartitionSpec as P
+    f = jax.shard_map(score_fn, mesh=sharding.mesh, in_specs=(P("pop"), P()), out_specs=P("pop"),
+                      check_vma=False)
+    return jax.jit(f)
+
+
+def _scorers(draw, score, feasible, base, space: ga.Space, settings: TuneSettings, sharding):
+    """fitness(genes, key) on n_scenarios drawn from key (inf where `feasible` says no),
+    and evaluate(params) on the fixed validation draw: the plain closed-loop score,
+    so a guard compares what the robot does. The draw runs in its own jit, apart from
+    the candidates, so sharding the population cannot change how it is computed."""
+    draw_train = jax.jit(lambda key: draw(key, settings.n_scenarios))
+    draw_val = jax.jit(lambda key: draw(key, settings.n_val_scenarios))
+
+    def masked(params, d):
+        J = score(params, d)
+        ok = feasible(params)
+        return J if ok is None else jnp.where(ok, J, jnp.inf)
+
+    score_genes = distribute(chunked(lambda genes, d: masked(assemble(base, space, space.decode(genes)), d),
+                                     settings.eval_chunk), sharding)
+    score_params = jax.jit(score)
+    val_key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), 10 ** 6)
+
+    def fitness(genes, key):
+        return score_genes(genes, draw_train(key))
+
+    def evaluate(params, key=val_key):
+        return score_params(params, draw_val(key))
+
+    return fitness, evaluate
+
+
+# ---------------------------------------------------------------- stages
+class Stage(NamedTuple):
+    name: str
+    space: ga.Space
+    base: object  # controller params the tuned fields go into
+    fitness: Callable  # (genes (P,nj,d), key) -> (P, nj), inf where infeasible/diverged
+    evaluate: Callable  # (params with (P,nj) leaves, key) -> (P, nj) on n_val fixed scenarios
+    loss: Callable  # (genes (nj,d), scenarios) -> (nj,) differentiable J per joint (smooth surrogates)
+    sample: Callable  # key -> scenarios for refinement
+    feasible: Callable = lambda params: None  # params -> (P, nj) bool, or None (no constraint)
+
+
+def _excitation(arm, cfg, horizon, unroll: int):
+    pid = controllers.make("pid", arm)
+    p = default_gains(cfg, pid, arm.nj, arm)
+    run = make_rollout(arm, pid, horizon, sensor=sensor_from_config(cfg), record=("q", "dq", "q_meas", "tau"),
+                       unroll=unroll)
+    return jax.vmap(run, in_axes=(None, 0)), p
+
+
+def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None, sharding=None) -> Stage:
+    """Tune (beta1, beta2, beta3[, b0]) of `controller`'s ESO under J (Eq. 25)."""
+    if controller not in ("ladrc", "drsmc"):
+        raise ConfigError(f"controller {controller!r} has no ESO to tune (use ladrc or drsmc)")
+    ctrl = controllers.make(controller, arm)
+    base = default_gains(cfg, ctrl, arm.nj, arm) if base is None else base
+    space = space_for(cfg, f"eso_{controller}", ctrl.params_type, arm.nj)
+    horizon = int(round(settings.horizon_s / arm.dt))
+    excite, pid_p = _excitation(arm, cfg, horizon, settings.unroll)
+    q0 = q0_from_config(cfg, arm)
+    dt = arm.dt
+    w = settings.eso_w
+    nom = make_nominal(arm)
+    b0_model = 1.0 / jnp.diag(nom.mass_matrix(jnp.asarray(q0)))
+
+    def data(key, S):
+        sc = sample_scenarios(key, S, arm, q0, settings.train, settings.horizon_s)
+        tr = excite(pid_p, sc)
+        u = tr.tau
+        if controller == "drsmc":  # ESO input D0^-1 (u - C0 dq - G0) (Remark 2)
+            def a_nom(y, dq, uu):
+                D, h = nom.dynamics(y, dq)
+                return spd_solve(D, uu - h)
+            acc = jax.vmap(jax.vmap(a_nom))(tr.q_meas, tr.dq, u)
+        else:
+            acc = None
+        return dict(y=tr.q_meas, q=tr.q, dq=tr.dq, u=u, acc=acc, diverged=tr.diverged)
+
+    def replay(p, d):
+        """J (nj,) of ESO params p ((nj,) leaves) on one excitation trace d."""
+        ep = eso_lib.ESOParams(p.beta1, p.beta2, p.beta3)
+        b0 = p.b0 if controller == "ladrc" else b0_model
+        st = eso_lib.eso_init(ep, d["y"][0], dt)
+        T = d["y"].shape[0]
+
+        def body(carry, k):
+            s, j1, j2 = carry
+            b0u_prev = (b0 * d["u"][k - 1] if controller == "ladrc" else d["acc"][k - 1])
+            b0u_prev = jnp.where(k > 0, b0u_prev, 0.0)
+            s = eso_lib.eso_update(s, b0u_prev, d["y"][k])
+            z = s.z
+            t = k * dt
+            j1 = j1 + (w.l01 * t * jnp.abs(z[:, 0] - d["q"][k]) + w.l02 * t * jnp.abs(z[:, 1] - d["dq"][k]))
+            a, b = d["u"][k], w.l03 * b0 * z[:, 2]
+            j2 = jnp.maximum(j2, (a * a + b * b) / (jnp.abs(a * b) + w.j2_eps ** 2))
+            return (s, j1, j2), None
+
+        z0 = jnp.zeros(arm.nj, d["y"].dtype)
+        (s, j1, j2), _ = jax.lax.scan(body, (st, z0, z0), jnp.arange(T), unroll=settings.unroll)
+        J = w.l1 * j1 * dt / (T * dt) + w.l2 * j2
+        return jnp.where(jnp.isfinite(J), J, jnp.inf)
+
+    def score(params, d):
+        """params (P, nj) leaves; d batched over S -> (P, nj)."""
+        J = jax.vmap(lambda p: jax.vmap(lambda dd: replay(p, dd))(d))(params)  # (P, S, nj)
+        return jnp.where(d["diverged"][None, :, None], jnp.inf, J).mean(1)
+
+    def feasible(params):
+        return _feasible(params, None, 0.0, settings.eso_floor(controller))  # no law: no boundary layer
+
+    fitness, evaluate = _scorers(data, score, feasible, base, space, settings, sharding)
+
+    def loss(g, d):
+        p = assemble(base, space, space.decode(g))
+        return jnp.mean(jax.vmap(lambda dd: replay(p, dd))(d), axis=0)
+
+    return Stage("eso", space, base, fitness, evaluate, loss,
+                 lambda key: data(key, settings.refine_scenarios), feasible)
+
+
+def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None, table: str | None = None,
+              smooth: bool = False, actuator=None, sharding=None, surrogate: bool = True,
+              bounds: dict | None = None) -> Stage:
+    """Tune `controller`'s law parameters (or the fields of [tune.bounds.<table>], or of
+    `bounds`) under J_e,
+    with `actuator` (default ideal; e.g. the learned actuation network) in the loop.
+    `loss` (built with smooth or refine_steps > 0) runs the smooth surrogate law, or with
+    surrogate=False the law as it runs (for gradient diagnostics)."""
+    ctrl = controllers.make(controller, arm)
+    base = default_gains(cfg, ctrl, arm.nj, arm) if base is None else base
+    space = space_for(cfg, table or controller, ctrl.params_type, arm.nj, bounds)
+    horizon = int(round(settings.horizon_s / arm.dt))
+    q0 = q0_from_config(cfg, arm)
+    sensor = sensor_from_config(cfg)
+    red = objectives.law_reducer(arm.dt, horizon, settings.law_w, u_scale=np.asarray(arm.rated_torque))
+    run = make_rollout(arm, ctrl, horizon, sensor=sensor, reducer=red, actuator=actuator, unroll=settings.unroll)
+    # many candidates x scenarios: vmap over scenarios inside, candidates outside
+    batched = jax.vmap(jax.vmap(run, in_axes=(None, 0)), in_axes=(0, None))
+
+    def score(params, sc):
+        (J, _), div = batched(params, sc)  # (P, S, nj), (P, S)
+        return jnp.where(div[..., None] | ~jnp.isfinite(J), jnp.inf, J).mean(1)
+
+    def feasible(params):
+        return _feasible(params, arm.dt, settings.bl_gain_max, settings.eso_floor(controller))
+
+    def sample(key, S):
+        return sample_scenarios(key, S, arm, q0, settings.train, settings.horizon_s)
+
+    fitness, evaluate = _scorers(sample, score, feasible, base, space, settings, sharding)
+
+    # gradient refinement: smooth surrogates, checkpointed scan
+    if smooth or settings.refine_steps > 0:
+        kw = {} if controller == "pid" or not surrogate else {"td_eps": settings.refine_td_eps}
+        if controller in ("smc", "drsmc") and surrogate:
+            kw["switch_mode"] = "tanh"
+        sctrl = controllers.make(controller, arm, **kw)
+        srun = jax.vmap(make_rollout(arm, sctrl, horizon, sensor=sensor, reducer=red, checkpoint=True,
+                                     actuator=actuator, unroll=settings.unroll), in_axes=(None, 0))
+    else:
+        srun = None
+
+    def loss(g, sc):
+        p = assemble(base, space, space.decode(g))
+        if "phi" in p._fields and surrogate:  # the tanh surrogate needs a boundary layer
+            p = p._replace(phi=jnp.maximum(p.phi, settings.refine_phi_min))
+        (J, _), _ = srun(p, sc)
+        return jnp.mean(J, axis=0)
+
+    return Stage("law", space, base, fitness, evaluate, loss,
+                 lambda key: sample(key, settings.refine_scenarios), feasible)
+
+
+# ---------------------------------------------------------------- GA driver
