@@ -109,7 +109,8 @@ def pipeline(arm, cfg: dict, controller: str, settings: TuneSettings, *, start=N
     fine-tune then co-tunes the observer with the actuator in the loop).
     Each stage starts from the one before and is guarded against it. `on_stage(tag,
     stage, settings, result)` is called after each (to write its gains before the next
-    starts). Returns {tag: TuneResult}; tags "<c>_eso", "<c>_law", "<c>"."""
+    starts). With `resume`, the stages that have a checkpoint in `checkpoint_dir` continue
+    from it and the others start. Returns {tag: TuneResult}; tags "<c>_eso", "<c>_law", "<c>"."""
     ctrl = controllers.make(controller, arm)
     from drsmc_jax.config import default_gains
     base = default_gains(cfg, ctrl, arm.nj, arm) if start is None else start
@@ -128,7 +129,9 @@ def pipeline(arm, cfg: dict, controller: str, settings: TuneSettings, *, start=N
         st = make(base)
         closed = closed_loop_evaluate(arm, cfg, st_settings, st, controller, actuator, sharding)
         ckpt = None if checkpoint_dir is None else pathlib.Path(checkpoint_dir) / f"{tag}.ckpt.npz"
-        r = tune(st, st_settings, start=base, nj=arm.nj, closed_loop=closed, checkpoint=ckpt, resume=resume,
+        # resuming a pipeline continues its stages that have a checkpoint and starts the rest
+        r = tune(st, st_settings, start=base, nj=arm.nj, closed_loop=closed, checkpoint=ckpt,
+                 resume=resume and ckpt is not None and ckpt.is_file(),
                  sharding=sharding, progress=progress, fingerprint_extra=f"{tag}:{controller}",
                  provenance=run_provenance(cfg, arm, base, actuator, actuator_id))
         out[tag] = r

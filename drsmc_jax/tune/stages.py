@@ -193,8 +193,14 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
         (J, _), div = batched(params, sc)  # (P, S, nj), (P, S)
         return jnp.where(div[..., None] | ~jnp.isfinite(J), jnp.inf, J).mean(1)
 
+    # The observer floor guards tuning on the ideal plant, where J_e's effort term would trade the
+    # observer for a quieter torque; with an actuator model in the loop its delay prices a fast
+    # observer itself (measured on the twin: with the floor the network-tuned DRSMC kept its
+    # 300 rad/s defaults and overshot 3.1 %, without it 0.47 %), so there the floor is off.
+    floor = settings.eso_floor(controller) if actuator is None else 0.0
+
     def feasible(params):
-        return _feasible(params, arm.dt, settings.bl_gain_max, settings.eso_floor(controller))
+        return _feasible(params, arm.dt, settings.bl_gain_max, floor)
 
     def sample(key, S):
         return sample_scenarios(key, S, arm, q0, settings.train, settings.horizon_s)
