@@ -42,7 +42,7 @@ def run_one(args, cfg, arm, settings, sharding, controller: str, actuator=None, 
 
     def write(tag, stage, st_settings, r):
         if r.stopped:
-            results[tag] = tuning_cli.stopped_note(r, pathlib.Path(args.out) / f"{tag}.ckpt.npz")
+            results[tag] = tuning_cli.stopped_note(r, tune.checkpoint_path(args.out, tag))
         else:
             results[tag] = tuning_cli.write_result(args.out, tag, controller, labels.get(tag, "J_e"), arm, cfg,
                                                    st_settings, stage, r,

@@ -117,17 +117,14 @@ def run_stage(cfg, arm, settings, stage: tune.Stage, controller: str, tag: str, 
               actuator=None, actuator_id: str = "") -> dict:
     """tune.tune on `stage` from `base` (guarded in closed loop under J_e), then write
     <out>/<tag>.json. Bad settings or a refused resume end the command with the reason."""
-    ckpt = pathlib.Path(out) / f"{tag}.ckpt.npz"
     try:
-        closed = tune.closed_loop_evaluate(arm, cfg, settings, stage, controller, actuator, sharding)
-        r = tune.tune(stage, settings, start=base, nj=arm.nj, closed_loop=closed, checkpoint=ckpt, resume=resume,
-                      sharding=sharding, progress=progress, fingerprint_extra=f"{tag}:{controller}",
-                      provenance=tune.run_provenance(cfg, arm, base, actuator, actuator_id),
-                      stop_after=stop_after)
+        r = tune.tune_stage(arm, cfg, controller, stage, settings, tag, base, actuator=actuator,
+                            actuator_id=actuator_id, checkpoint_dir=out, resume=resume, sharding=sharding,
+                            progress=progress, stop_after=stop_after)
     except (FileNotFoundError, ValueError) as exc:
         fail(str(exc))
     if r.stopped:
-        return stopped_note(r, ckpt)
+        return stopped_note(r, tune.checkpoint_path(out, tag))
     return write_result(out, tag, controller, label, arm, cfg, settings, stage, r, extra_meta)
 
 

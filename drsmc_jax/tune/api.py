@@ -93,6 +93,24 @@ def tune(stage: Stage, settings: TuneSettings, *, start, nj: int, closed_loop: C
     return TuneResult(g.params, g, J0, J1, res, refined, False)
 
 
+def checkpoint_path(checkpoint_dir, tag: str) -> pathlib.Path | None:
+    """Where the stage `tag` keeps its checkpoint: <checkpoint_dir>/<tag>.ckpt.npz (None: no checkpoints)."""
+    return None if checkpoint_dir is None else pathlib.Path(checkpoint_dir) / f"{tag}.ckpt.npz"
+
+
+def tune_stage(arm, cfg: dict, controller: str, stage: Stage, settings: TuneSettings, tag: str, start, *,
+               actuator=None, actuator_id: str = "", checkpoint_dir=None, resume: bool = False, sharding=None,
+               progress: bool = True, stop_after: int | None = None) -> TuneResult:
+    """`tune` with what every tuning command shares: the guard in closed loop under J_e
+    (closed_loop_evaluate, with `actuator`), the checkpoint at checkpoint_path(checkpoint_dir,
+    tag), and a fingerprint of the tag, the controller and run_provenance."""
+    return tune(stage, settings, start=start, nj=arm.nj,
+                closed_loop=closed_loop_evaluate(arm, cfg, settings, stage, controller, actuator, sharding),
+                checkpoint=checkpoint_path(checkpoint_dir, tag), resume=resume, sharding=sharding,
+                progress=progress, fingerprint_extra=f"{tag}:{controller}",
+                provenance=run_provenance(cfg, arm, start, actuator, actuator_id), stop_after=stop_after)
+
+
 def joint_bounds(cfg: dict, controller: str) -> dict:
     """The fine-tune's search space: the ESO's bounds (where the law has one) and the law's."""
     b = cfg["tune"]["bounds"]
@@ -127,13 +145,11 @@ def pipeline(arm, cfg: dict, controller: str, settings: TuneSettings, *, start=N
     out = {}
     for tag, st_settings, make in plan:
         st = make(base)
-        closed = closed_loop_evaluate(arm, cfg, st_settings, st, controller, actuator, sharding)
-        ckpt = None if checkpoint_dir is None else pathlib.Path(checkpoint_dir) / f"{tag}.ckpt.npz"
+        ckpt = checkpoint_path(checkpoint_dir, tag)
         # resuming a pipeline continues its stages that have a checkpoint and starts the rest
-        r = tune(st, st_settings, start=base, nj=arm.nj, closed_loop=closed, checkpoint=ckpt,
-                 resume=resume and ckpt is not None and ckpt.is_file(),
-                 sharding=sharding, progress=progress, fingerprint_extra=f"{tag}:{controller}",
-                 provenance=run_provenance(cfg, arm, base, actuator, actuator_id))
+        r = tune_stage(arm, cfg, controller, st, st_settings, tag, base, actuator=actuator, actuator_id=actuator_id,
+                       checkpoint_dir=checkpoint_dir, resume=resume and ckpt is not None and ckpt.is_file(),
+                       sharding=sharding, progress=progress)
         out[tag] = r
         if on_stage is not None:
             on_stage(tag, st, st_settings, r)
