@@ -49,6 +49,8 @@ def test_reproduce_writes_the_folder_and_its_report_comes_from_the_run(tmp_path,
             for where in ("sim", "twin"):
                 assert report._fmt(js[table][conv][where]["drsmc"][key]) in rep, (conv, table, key, where)
         assert set(js["fig14"][conv]["sim"]) == {"0.0", "0.5", "1.0", "4.0"}
+        for f, m in js["fig14"][conv]["sim"].items():  # the added error is e(with) - e(without) on M_a's window
+            assert m["M_a_added"] > 0 and abs(m["M_a"] - m["M_a_no_dist"]) <= m["M_a_added"] + 1e-9, (conv, f, m)
         assert set(js["table2_ff"][conv]["sim"]) == set(js["table2_ff"][conv]["twin"]) == set(reproduce.NAMES)
         assert {"spread", "best_share"} <= set(js["robust"][conv]["disturbance"]["sim"])
     # the TD's lag behind the sine is in the raw error, not in e1; with feed-forward the laws use q_d itself
@@ -56,6 +58,7 @@ def test_reproduce_writes_the_folder_and_its_report_comes_from_the_run(tmp_path,
     assert t2["paper"] < t2["raw"]
     assert report._fmt(js["table2_ff"]["raw"]["sim"]["drsmc"]["M_a"]) in rep
     assert "with reference feed-forward" in rep and "errors: raw (q_d - true q)" in rep
+    assert "M_a added by the disturbance" in rep and "The same case with no disturbance" in rep
     # disturbance-free twin and sim differ (the twin is another plant with other drives)
     assert js["table1"]["paper"]["twin"]["pid"]["ess"] != js["table1"]["paper"]["sim"]["pid"]["ess"]
     cl = report.claims(js)

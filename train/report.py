@@ -163,14 +163,26 @@ def claims(res, conv: str = "paper") -> list[dict]:
     for where, d in res.get("fig14", {}).items():
         freqs = sorted(d, key=float)
         ma = [d[f]["M_a"] for f in freqs]
-        add("DRSMC suppresses low-frequency disturbances best: its error grows with the disturbance frequency "
-            "(Fig. 14)", where, bool(np.all(np.diff(ma) >= 0)),
-            "M_a: " + ", ".join(f"{float(f):g} Hz {_fmt(m)}" for f, m in zip(freqs, ma)) + " deg")
+        total = ", ".join(f"{float(f):g} Hz {_fmt(m)}" for f, m in zip(freqs, ma))
+        if all("M_a_added" in d[f] for f in freqs):
+            # judged on the error the disturbance adds: the total also holds the error of
+            # tracking the sine with no disturbance at all, larger than that at low frequencies
+            add_ = [d[f]["M_a_added"] for f in freqs]
+            add("DRSMC suppresses low-frequency disturbances best: the error it adds grows with the disturbance "
+                "frequency (Fig. 14)", where, bool(np.all(np.diff(add_) >= 0)),
+                "M_a added by the disturbance (e with minus e without, same noise): "
+                + ", ".join(f"{float(f):g} Hz {_fmt(m)}" for f, m in zip(freqs, add_))
+                + f" deg; total M_a: {total} deg; no disturbance: {_fmt(d[freqs[0]]['M_a_no_dist'])} deg")
+        else:  # metrics.json from before the no-disturbance baseline
+            add("DRSMC suppresses low-frequency disturbances best: its error grows with the disturbance frequency "
+                "(Fig. 14)", where, bool(np.all(np.diff(ma) >= 0)), f"M_a: {total} deg")
         low = [f for f in freqs if float(f) <= 0.5]
         mx = max(d[f]["max_err_last_1s"] for f in low)
+        floor = d[low[0]].get("max_err_no_dist_last_1s")
         add("DRSMC's joint error stays under 0.01 deg within the -3 dB bandwidth (0 and 0.5 Hz) (Fig. 14)", where,
             mx < 0.01, "max |e| over the last second: " + ", ".join(
-                f"{float(f):g} Hz {_fmt(d[f]['max_err_last_1s'])}" for f in low) + " deg")
+                f"{float(f):g} Hz {_fmt(d[f]['max_err_last_1s'])}" for f in low) + " deg"
+            + (f" (no disturbance: {_fmt(floor)} deg)" if floor is not None else ""))
     act = res.get("actuation")
     if act:
         v = act.get("network_val", {})
@@ -255,8 +267,16 @@ def _fig14_table(d) -> list:
     L = ["| | " + " | ".join(f"{float(f):g} Hz" for f in fs0) + " |", "|---" * (len(fs0) + 1) + "|"]
     for where, dd in d.items():
         fs = sorted(dd, key=float)
-        for k, lab in (("M_p", "M_p [deg]"), ("M_a", "M_a [deg]"), ("max_err_last_1s", "max abs e, last 1 s [deg]")):
-            L.append(f"| {lab} {WHERE[where]} | " + " | ".join(_fmt(dd[f][k]) for f in fs) + " |")
+        for k, lab in (("M_p", "M_p [deg]"), ("M_a", "M_a [deg]"), ("max_err_last_1s", "max abs e, last 1 s [deg]"),
+                       ("M_a_added", "M_a added by the disturbance [deg]"),
+                       ("max_added_last_1s", "max abs added, last 1 s [deg]")):
+            if all(k in dd[f] for f in fs):
+                L.append(f"| {lab} {WHERE[where]} | " + " | ".join(_fmt(dd[f][k]) for f in fs) + " |")
+    none = [(WHERE[w], dd[f]) for w, dd in d.items() for f in sorted(dd, key=float)[:1] if "M_a_no_dist" in dd[f]]
+    if none:
+        L += ["", "The same case with no disturbance: " + "; ".join(
+            f"{w} M_a {_fmt(m['M_a_no_dist'])} deg, max abs e over the last second {_fmt(m['max_err_no_dist_last_1s'])} deg"
+            for w, m in none) + ". 'Added' is e(with) - e(without) under the same sensor noise, on the same windows."]
     return L
 
 

@@ -69,7 +69,7 @@ import numpy as np  # noqa: E402
 
 from drsmc_jax import config as cfglib  # noqa: E402
 from drsmc_jax import io_util  # noqa: E402
-from drsmc_jax import controllers, evaluate, robust, tune  # noqa: E402
+from drsmc_jax import controllers, evaluate, metrics, robust, tune  # noqa: E402
 from drsmc_jax.controllers.base import combine  # noqa: E402
 from drsmc_jax.gains import load_gains  # noqa: E402
 from drsmc_jax.loop import stack_scenarios  # noqa: E402
@@ -158,6 +158,8 @@ class Evaluator:
             s = cfglib.scenario_spec(cfg, c.get("scenario", scenario_name))
             if "dist_freq" in c:  # Fig. 14: windows of one reference period, whatever the disturbance's
                 s = s.replace(dist_freq=c["dist_freq"], metric_cycle_s=1.0 / float(np.max(s.freq)))
+            if c.get("no_dist"):  # Fig. 14's baseline: the same case without the disturbance
+                s = s.replace(dist_tq_frac=0.0, dist_const=0.0)
             scs.append(s.build(arm, q0, jax.random.PRNGKey(c["noise"])))
             sc_cfgs.append(s)
             horizons.add(s.horizon(arm.dt))
@@ -245,6 +247,35 @@ def plot_errors(path, traces: dict, dt, joint_names, title, t1=None):
     plt.close(fig)
 
 
+def fig14_block(cases, tr, per, conv: str, dt: float, t1: float, cycle_s: float) -> dict:
+    """Fig. 14 per disturbance frequency: the error (M_p, M_p-p, M_a, max over the last
+    second) and the part of it the disturbance adds, e(with) - e(without) under the same
+    sensor noise, on the same windows. Without the disturbance the law still tracks the
+    sine with some error; at low frequencies that floor is larger than what the disturbance
+    adds, so the total alone cannot show how the error depends on the frequency."""
+    f14 = [i for i, c in enumerate(cases) if c.get("fig14")]
+    base = next(i for i in f14 if cases[i].get("no_dist"))
+    last_n = int(round(1.0 / dt))  # the last second
+    err = {i: np.rad2deg(np.asarray(evaluate.error_signals(member(tr, i), conv)[0])) for i in f14}
+    none = metrics.disturbance_metrics(err[base], dt, t1, cycle_s)  # its scenario has no Table 2 metrics
+    out = {}
+    for i in f14:
+        if i == base:
+            continue
+        m, added = per[i][conv], err[i] - err[base]
+        am = metrics.disturbance_metrics(added, dt, t1, cycle_s)
+        out[str(cases[i]["dist_freq"])] = {
+            "M_p": float(np.mean(m["M_p"])), "M_pp": float(np.mean(m["M_pp"])), "M_a": float(np.mean(m["M_a"])),
+            "max_err_last_1s": float(np.max(np.abs(err[i][-last_n:]))),
+            "max_err_last_1s_per_joint": np.max(np.abs(err[i][-last_n:]), axis=0).tolist(),
+            "M_a_added": float(np.mean(am["M_a"])), "M_pp_added": float(np.mean(am["M_pp"])),
+            "max_added_last_1s": float(np.max(np.abs(added[-last_n:]))),
+            "M_a_no_dist": float(np.mean(none["M_a"])),
+            "max_err_no_dist_last_1s": float(np.max(np.abs(err[base][-last_n:]))),
+            "diverged": bool(m["diverged"])}
+    return out
+
+
 def member(tr, i):
     return jax.tree_util.tree_map(lambda x: np.asarray(x[i]), tr)
 
@@ -285,6 +316,8 @@ def experiments(args, cfg, arm, gains: dict, out: pathlib.Path) -> dict:
             if scen == "disturbance":  # Fig. 14: DRSMC (first tuning seed) at each disturbance frequency
                 for f in FIG14_FREQS:
                     cases.append(dict(ctrl="drsmc", tseed=s0, plant=nom_pl, noise=0, dist_freq=f, fig14=True))
+                cases.append(dict(ctrl="drsmc", tseed=s0, plant=nom_pl, noise=0, dist_freq=0.0, fig14=True,
+                                  no_dist=True))
                 if has_ff:  # Table 2 with reference feed-forward: the nominal case of every law
                     ff = [dict(ctrl=n, tseed=s0, plant=nom_pl, noise=0, scenario=FF_SCENARIO, ff=True) for n in NAMES]
             # the feed-forward cases ride in the same batch (one compile) when the horizons match
@@ -346,22 +379,14 @@ def experiments(args, cfg, arm, gains: dict, out: pathlib.Path) -> dict:
                 res["tuning_seeds"][conv].setdefault(scen, {})[where] = {
                     n: {k: spread([r["metrics"][k] for r in seed_rows if r["ctrl"] == n]) for k in keys} for n in NAMES}
             if scen == "disturbance":
-                f14 = {i: c for i, c in enumerate(cases) if c.get("fig14")}
+                cycle = 1.0 / float(np.max(cfglib.scenario_spec(cfg, scen).freq))  # as Evaluator.run
                 for conv in CONVENTIONS:
-                    res["fig14"][conv][where] = {}
-                f14_traces = {}
-                last_n = int(round(1.0 / arm.dt))  # the last second
-                for i, c in f14.items():
-                    mt = member(tr, i)
-                    for conv in CONVENTIONS:
-                        m = per[i][conv]
-                        last = np.rad2deg(np.asarray(evaluate.error_signals(mt, conv)[0]))[-last_n:]
-                        res["fig14"][conv][where][str(c["dist_freq"])] = {
-                            "M_p": float(np.mean(m["M_p"])), "M_pp": float(np.mean(m["M_pp"])),
-                            "M_a": float(np.mean(m["M_a"])), "max_err_last_1s": float(np.max(np.abs(last))),
-                            "max_err_last_1s_per_joint": np.max(np.abs(last), axis=0).tolist(),
-                            "diverged": bool(m["diverged"])}
-                    f14_traces[f"d{len(f14_traces) + 1}: {c['dist_freq']:g} Hz"] = mt
+                    res["fig14"][conv][where] = fig14_block(cases, tr, per, conv, arm.dt, t1, cycle)
+                f14 = [(i, c) for i, c in enumerate(cases) if c.get("fig14")]
+                f14_traces = {"no disturbance": member(tr, next(i for i, c in f14 if c.get("no_dist")))}  # drawn first
+                for i, c in f14:
+                    if not c.get("no_dist"):
+                        f14_traces[f"d{len(f14_traces)}: {c['dist_freq']:g} Hz"] = member(tr, i)
                 plot_errors(out / f"fig14_dist_freqs_{where}.png", f14_traces, arm.dt, arm.joint_names,
                             f"DRSMC under disturbance frequencies ({where}): joint errors (paper convention)", t1)
     res["plants"] = plant_labels
