@@ -56,7 +56,7 @@ def test_twin_plant_matches_c_with_stribeck(arm, rng):
 
 @pytest.fixture(scope="module")
 def twin_log(cfg):
-    from train.collect_actuator_data import collect
+    from drsmc_jax.excitation import collect
     log, q, div = collect(cfg, runs=10, seconds=2.0, seed=0)
     assert not div.any()
     return log

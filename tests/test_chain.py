@@ -1,6 +1,5 @@
 """Serial-chain dynamics (chain.py) against MuJoCo's C engine and MJX."""
 import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest

@@ -38,13 +38,11 @@ def test_closed_loop_matches_c_engine_with_numpy_pid(arm, pid, pid_gains, batche
     # reference: C engine, NumPy PID fed the 1-step-delayed angle, Eq. 29 disturbance
     d = mujoco.MjData(arm.mj_model)
     d.qpos[:] = q0
-    qs, taus = [], []
+    qs = []
     gains = [np.asarray(g) for g in pid_gains]
-    hist = []
     q_prev = q0.copy()
     e_seq = []
     tau_ref = []
-    state = None
     for k in range(T):
         t = k * arm.dt
         q_meas = q_prev

@@ -209,19 +209,19 @@ def test_plots_carry_the_marks_an_engineer_expects(tmp_path):
     one style per controller; the file is written."""
     from types import SimpleNamespace
 
-    from drsmc_jax import evaluate
+    from drsmc_jax import plots
     T, nj = 200, 2
     t = np.arange(T) * 1e-3
     ref = np.where(t[:, None] > 0.02, 0.2, 0.0) * np.ones((1, nj))
     tr = SimpleNamespace(q=ref * (1 - np.exp(-t[:, None] / 0.02)), q_ref=ref, q_law=ref * 0.9, q_meas=ref * 0.95,
                          tau=np.sin(t[:, None] * 50) * np.ones((1, nj)))
     kw = dict(rated=np.array([5.0, 2.0]), band=np.array([0.2, 0.2]), onset=0.1)
-    labels = evaluate.plot_trace(tmp_path / "a.png", tr, 1e-3, ["j1", "j2"], "title", name="drsmc", **kw)
+    labels = plots.plot_trace(tmp_path / "a.png", tr, 1e-3, ["j1", "j2"], "title", name="drsmc", **kw)
     for want in ("reference q_d", "raw error q_d - q", "paper e1 = law's ref - q_meas", "rated torque", "2 % band",
                  "disturbance on"):
         assert want in labels, want
-    labels = evaluate.plot_compare(tmp_path / "b.png", {"drsmc": tr, "pid": tr, "ladrc": tr}, 1e-3, ["j1", "j2"],
-                                   "title", **kw)
+    labels = plots.plot_compare(tmp_path / "b.png", {"drsmc": tr, "pid": tr, "ladrc": tr}, 1e-3, ["j1", "j2"],
+                                "title", **kw)
     assert labels[:4] == ["reference q_d", "PID", "LADRC", "DRSMC"]  # drawing order: DRSMC on top
     assert (tmp_path / "a.png").stat().st_size > 10_000 and (tmp_path / "b.png").stat().st_size > 10_000
-    assert len({evaluate.STYLE[n] for n in evaluate.STYLE}) == len(evaluate.STYLE)
+    assert len({plots.STYLE[n] for n in plots.STYLE}) == len(plots.STYLE)

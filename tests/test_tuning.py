@@ -9,7 +9,7 @@ import pytest
 from drsmc_jax import config as cfglib
 from drsmc_jax import controllers, eso as eso_lib, ga, objectives, tune
 from drsmc_jax.gains import load_gains
-from drsmc_jax.loop import SensorConfig, make_rollout, stack_scenarios
+from drsmc_jax.loop import make_rollout, stack_scenarios
 
 TINY = ["tune.population=8", "tune.islands=2", "tune.elite=1", "tune.generations=4", "tune.migration_interval=2",
         "tune.horizon_s=0.5", "tune.n_scenarios=2", "tune.n_val_scenarios=3", "tune.checkpoint_every=2",
@@ -131,7 +131,7 @@ def test_tune_eso_small_budget_beats_defaults_and_resumes(tmp_path, capsys):
     from drsmc_jax import io_util
     orphan = tmp_path / "b" / f"ladrc_eso.ckpt.npz.{io_util._host()}.{2 ** 22 + 4321}.x1.tmp.npz"
     orphan.write_bytes(b"half a checkpoint")  # its writer was killed mid-write
-    res = tune_eso.main(args + ["--resume"])
+    tune_eso.main(args + ["--resume"])
     assert not orphan.exists()
     a = json.loads((tmp_path / "a" / "ladrc_eso.json").read_text())["params"]
     b = json.loads((tmp_path / "b" / "ladrc_eso.json").read_text())["params"]

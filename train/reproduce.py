@@ -68,13 +68,13 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from drsmc_jax import config as cfglib  # noqa: E402
-from drsmc_jax import io_util  # noqa: E402
+from drsmc_jax import actuator_data, excitation, io_util, plots  # noqa: E402
 from drsmc_jax import controllers, evaluate, metrics, robust, tune  # noqa: E402
 from drsmc_jax.controllers.base import combine  # noqa: E402
 from drsmc_jax.gains import load_gains  # noqa: E402
 from drsmc_jax.loop import stack_scenarios  # noqa: E402
 from drsmc_jax.twin import twin_actuator, twin_arm  # noqa: E402
-from train import pipeline, report, tuning_cli  # noqa: E402
+from train import collect_actuator_data, pipeline, report, train_actuator, transfer, tuning_cli  # noqa: E402
 from train.common import fail  # noqa: E402
 
 PAPER_CONFIG = cfglib.CONFIG_DIR / "paper.toml"
@@ -220,31 +220,6 @@ def best_share(rows, keys, names) -> dict:
     return out
 
 
-def plot_errors(path, traces: dict, dt, joint_names, title, t1=None):
-    """Figs. 8/12/14 style: each joint's tracking error e1 = law's reference - measured
-    angle (the paper convention, Eq. 15) under each run; one legend for all panels."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    nj = len(joint_names)
-    fig, axes = plt.subplots(1, nj, figsize=(3.2 * nj, 3.8), sharex=True)
-    for label, tr in traces.items():
-        e = np.rad2deg(np.asarray(evaluate.error_signals(tr, "paper")[0]))
-        t = np.arange(e.shape[0]) * dt
-        for j in range(nj):
-            axes[j].plot(t, e[:, j], lw=0.9, label=label)
-    for j in range(nj):
-        axes[j].set_title(joint_names[j], fontsize=9)
-        axes[j].set_xlabel("time [s]")
-        if t1 is not None:
-            axes[j].axvline(t1, color="k", lw=0.7, ls=":", label=f"disturbance onset (t1 = {t1:g} s)")
-    axes[0].set_ylabel("e1 = law ref - measured [deg]")
-    h, lab = axes[0].get_legend_handles_labels()
-    fig.legend(h, lab, loc="upper right", ncol=len(lab), fontsize=8, frameon=False)
-    fig.suptitle(title, x=0.02, ha="left")
-    fig.tight_layout(rect=(0, 0, 1, 0.92))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def fig14_block(cases, tr, per, conv: str, dt: float, t1: float, cycle_s: float) -> dict:
@@ -346,13 +321,13 @@ def experiments(args, cfg, arm, gains: dict, out: pathlib.Path) -> dict:
             png = out / f"{tag[scen][where]}_{scen}_{where}.png"
             title = f"{scen} / {'simulation' if where == 'sim' else 'hardware twin'}"
             if scen == "square":
-                evaluate.plot_compare(png, traces, arm.dt, arm.joint_names, title)
+                plots.plot_compare(png, traces, arm.dt, arm.joint_names, title)
             else:
-                evaluate.plot_compare(out / f"{tag[scen][where]}_{scen}_{where}_angles.png", traces, arm.dt,
+                plots.plot_compare(out / f"{tag[scen][where]}_{scen}_{where}_angles.png", traces, arm.dt,
                                       arm.joint_names, title)
-                plot_errors(png, traces, arm.dt, arm.joint_names, title + ": joint errors (paper convention)", t1)
+                plots.plot_errors(png, traces, arm.dt, arm.joint_names, title + ": joint errors (paper convention)", t1)
                 if ff:
-                    plot_errors(out / f"{tag[scen][where]}_{FF_SCENARIO}_{where}.png",
+                    plots.plot_errors(out / f"{tag[scen][where]}_{FF_SCENARIO}_{where}.png",
                                 {c["ctrl"].upper(): member(tr_ff, i) for c, i in zip(ff, ff_idx)}, arm.dt,
                                 arm.joint_names, title + " with reference feed-forward: joint errors "
                                 "(paper convention)", t1)
@@ -387,7 +362,7 @@ def experiments(args, cfg, arm, gains: dict, out: pathlib.Path) -> dict:
                 for i, c in f14:
                     if not c.get("no_dist"):
                         f14_traces[f"d{len(f14_traces)}: {c['dist_freq']:g} Hz"] = member(tr, i)
-                plot_errors(out / f"fig14_dist_freqs_{where}.png", f14_traces, arm.dt, arm.joint_names,
+                plots.plot_errors(out / f"fig14_dist_freqs_{where}.png", f14_traces, arm.dt, arm.joint_names,
                             f"DRSMC under disturbance frequencies ({where}): joint errors (paper convention)", t1)
     res["plants"] = plant_labels
     res["_robust_rows"] = robust_rows
@@ -395,32 +370,30 @@ def experiments(args, cfg, arm, gains: dict, out: pathlib.Path) -> dict:
 
 
 # ------------------------------------------------------------------------- actuation
-def actuation_net(args, cfg_path_args, out: pathlib.Path) -> pathlib.Path:
+def actuation_net(args, cfg, out: pathlib.Path) -> pathlib.Path:
     """Fig. 3: logs from the twin's drives, then the actuation network trained on them."""
-    from train import collect_actuator_data, train_actuator
     d = out / "actuator"
-    log = d / "twin_log.npz"
+    log_path = d / "twin_log.npz"
     net = d / "net.npz"
-    if not (args.resume and log.is_file()):
-        collect_actuator_data.main(cfg_path_args + ["--runs", str(args.actuator_runs), "--out", str(log)])
+    if not (args.resume and log_path.is_file()):
+        t0 = time.perf_counter()
+        log, q, div = excitation.collect(cfg, args.actuator_runs, collect_actuator_data.RUN_S,
+                                           collect_actuator_data.SEED)
+        actuator_data.save_log(log_path, log, q=q)
+        print(f"collected {args.actuator_runs} runs x {collect_actuator_data.RUN_S:g} s in {time.perf_counter() - t0:.1f}s "
+              f"({int(div.sum())} runs diverged); wrote {log_path}", flush=True)
     if not (args.resume and net.is_file()):
-        train_actuator.main(cfg_path_args + ["--data", str(log), "--out", str(net), "--plot",
-                                             str(out / "fig3_actuation_network.png"), "--no-progress"])
+        train_actuator.fit(actuator_data.read_log(log_path), str(log_path), net,
+                           plot=out / "fig3_actuation_network.png", progress=False)
     return net
 
 
-def actuation(args, cfg_path_args, out: pathlib.Path, net: pathlib.Path) -> dict:
+def actuation(args, cfg, arm, settings, sharding, out: pathlib.Path, net: pathlib.Path) -> dict:
     """The network's validation error and Fig. 4's transfer experiment."""
-    from train import transfer
     with np.load(net, allow_pickle=False) as z:
         meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
-    tr_args = cfg_path_args + ["--controller", "drsmc", "--net", str(net), "--out", str(out / "transfer"),
-                               "--plot", str(out / "fig4_transfer.png")]
-    if args.no_progress:
-        tr_args.append("--no-progress")
-    if args.resume:
-        tr_args.append("--resume")
-    rows = transfer.main(tr_args)
+    rows = transfer.run(cfg, arm, settings, sharding, "drsmc", net, out / "transfer", resume=args.resume,
+                        progress=not args.no_progress, plot=out / "fig4_transfer.png")
     val = meta.get("val", {})
     return {"network_val": {k: float(np.mean(v)) for k, v in val.items()}, "transfer": rows}
 
@@ -469,12 +442,11 @@ def main(argv=None):
     cfg, arm, settings, sharding = tuning_cli.setup(args)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg_args = (["--config", args.config] if args.config else []) + sum([["--set", s] for s in args.set], [])
     timings = {}
     net = None
     if not args.skip_actuator:  # first: the robot's gains are tuned through it
         t0 = time.perf_counter()
-        net = actuation_net(args, cfg_args, out)
+        net = actuation_net(args, cfg, out)
         timings["actuation_net_s"] = time.perf_counter() - t0
     # simulation tables: gains tuned with the ideal actuator; hardware-twin tables: gains tuned
     # with the network learned from the twin's logs in the loop (Sec. 3.2, as for the robot)
@@ -509,7 +481,7 @@ def main(argv=None):
     robust_rows = res.pop("_robust_rows")
     if net is not None:
         t0 = time.perf_counter()
-        res["actuation"] = actuation(args, cfg_args, out, net)
+        res["actuation"] = actuation(args, cfg, arm, settings, sharding, out, net)
         timings["actuation_s"] = time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - t_start
     dev = jax.devices()[0]

@@ -42,7 +42,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from drsmc_jax import config as cfglib  # noqa: E402
-from drsmc_jax import controllers, evaluate, io_util, metrics  # noqa: E402
+from drsmc_jax import controllers, evaluate, io_util, metrics, plots  # noqa: E402
 from drsmc_jax.gains import GainsError, load_gains  # noqa: E402
 from drsmc_jax.controllers.base import combine  # noqa: E402
 from drsmc_jax.loop import make_rollout  # noqa: E402
@@ -134,7 +134,7 @@ def compare(cfg, arm, scenario_name: str, *, out, gains_dir=None, seed: int = 0,
     origin = "default" if not gains_dir else _origin(pathlib.Path(gains_dir).resolve().name + "-dir")
     png = out / f"compare_{scenario_name}_{origin}.png"
     src = "config defaults" if not gains_dir else f"gains from {gains_dir} ({', '.join(sources.values())})"
-    evaluate.plot_compare(png, traces, arm.dt, arm.joint_names,
+    plots.plot_compare(png, traces, arm.dt, arm.joint_names,
                           f"comparison / scenario '{scenario_name}' / {src}",
                           **_plot_marks(cfg, scenario_name, arm))
     js = out / f"compare_{scenario_name}_{origin}.json"
@@ -174,7 +174,7 @@ def main(argv=None) -> dict:
     png = out / f"{args.controller}_{args.scenario}_{origin}.png"
     gains_src = str(args.gains) if args.gains else f"config [gains.{args.controller}]"
     src = f"gains {args.gains}" if args.gains else f"config defaults [gains.{args.controller}]"
-    evaluate.plot_trace(png, trace, arm.dt, arm.joint_names,
+    plots.plot_trace(png, trace, arm.dt, arm.joint_names,
                         f"{args.controller.upper()} / scenario '{args.scenario}' / {src}",
                         name=args.controller, **_plot_marks(cfg, args.scenario, arm))
     js = out / f"{args.controller}_{args.scenario}_{origin}.json"

@@ -41,65 +41,42 @@ def build_parser():
 if __name__ == "__main__" and common.help_requested():
     build_parser().parse_args()
 
-import json  # noqa: E402
-import pathlib  # noqa: E402
 import time  # noqa: E402
 
 import drsmc_jax  # noqa: E402,F401  (sets the CPU XLA flag before JAX starts)
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from drsmc_jax import actuation_net as an  # noqa: E402
-from drsmc_jax import actuator_data  # noqa: E402
+from drsmc_jax import actuator_data, excitation, plots  # noqa: E402
 from train.common import fail  # noqa: E402
 
 
-def twin_step_log(joint: int = 1, level: float = 10.0, T: int = 400, k_step: int = 100) -> actuator_data.Log:
-    """The twin's drives answering a commanded torque step on `joint` (joint at rest)."""
-    import jax
-    from drsmc_jax import config as cfglib
-    from drsmc_jax.twin import twin_actuator
-    arm = cfglib.arm_from_config(cfglib.load_config())
-    act = twin_actuator(arm)
-    cmd = np.zeros((T, arm.nj))
-    cmd[k_step:, joint] = level
-    qv = np.zeros_like(cmd)
-
-    def body(st, x):
-        tau, st = act.apply(st, *x)
-        return st, tau
-    tau = np.asarray(jax.lax.scan(body, act.init(arm.nj, jnp.float32),
-                                  (jnp.asarray(cmd, jnp.float32), jnp.asarray(qv, jnp.float32)))[1])
-    return actuator_data.Log(cmd[None], qv[None], tau[None], 1.0 / arm.dt, arm.joint_names)
-
-
-def plot_validation(path, net, log: actuator_data.Log, joint: int = 1, window: float = 0.3) -> None:
-    """Fig. 3: commanded (= ideal model), delivered and MLP-predicted torque around the
-    largest commanded step of the log's first run."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    H = net.history
-    tc, qv, tq = log.tau_cmd[0], log.qvel[0], log.tau[0]
-    k = int(np.argmax(np.abs(np.diff(tc[:, joint])))) + 1
-    n = int(window * log.rate_hz)
-    lo, hi = max(H, k - n // 3), min(len(tc), k + n)
-    idx = np.arange(lo, hi)
-    th = np.stack([tc[i - H + 1:i + 1] for i in idx])
-    vh = np.stack([qv[i - H + 1:i + 1] for i in idx])
-    pred = np.asarray(an.predict(net, jnp.asarray(th, jnp.float32), jnp.asarray(vh, jnp.float32)))[:, joint]
-    t = (idx - k) / log.rate_hz
-    fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(t, tc[idx, joint], "k--", lw=1, label="commanded (= ideal model)")
-    ax.plot(t, tq[idx, joint], lw=1.4, label="delivered (twin)")
-    ax.plot(t, pred, lw=1.2, label="actuation network")
-    ax.set_xlabel("time from step [s]")
-    ax.set_ylabel(f"{log.joint_names[joint]} torque [Nm]")
-    ax.legend()
-    ax.set_title("Actuation network validation (cf. Fig. 3)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+def fit(log: actuator_data.Log, data_label: str, out, *, plot=None, seed: int = 0, progress: bool = True,
+        **train_kw) -> actuator_data.TrainResult:
+    """Train on `log`, print the validation table, write the network to `out` (and the
+    Fig. 3 plot to `plot`); train_kw go to actuator_data.train."""
+    n = log.tau.shape[0] * log.tau.shape[1]
+    print(f"log: {log.tau.shape[0]} run(s), {n:,} samples per joint, {len(log.joint_names)} joints, {log.rate_hz:g} Hz")
+    t0 = time.perf_counter()
+    res = actuator_data.train(log, seed=seed, progress=progress, **train_kw)
+    v = res.val
+    print(f"trained {res.epochs} epochs in {time.perf_counter() - t0:.1f}s; validation split:")
+    print(f"{'joint':<14}{'RMS net':>10}{'RMS ideal':>11}{'MAE net':>10}{'MAE ideal':>11}  [Nm]")
+    for j, name in enumerate(log.joint_names):
+        print(f"{name:<14}{v['rms'][j]:>10.4f}{v['rms_ideal'][j]:>11.4f}{v['mae'][j]:>10.4f}{v['mae_ideal'][j]:>11.4f}")
+    print(f"{'mean':<14}{v['rms'].mean():>10.4f}{v['rms_ideal'].mean():>11.4f}{v['mae'].mean():>10.4f}"
+          f"{v['mae_ideal'].mean():>11.4f}   (paper: MAE 0.297 net vs 0.578 ideal)")
+    meta = {"data": data_label, "epochs": res.epochs, "seed": seed, "history_log": res.history,
+            "val": {k: np.asarray(x).tolist() for k, x in v.items()}}
+    path = an.save(out, res.net, meta)
+    print(f"wrote {path}")
+    if plot:
+        from drsmc_jax import config as cfglib
+        twin_data = log.joint_names == cfglib.arm_from_config(cfglib.load_config()).joint_names
+        # on twin data, show a clean commanded step through the twin's drives (as in Fig. 3)
+        plots.plot_validation(plot, res.net, excitation.twin_step_log() if twin_data else log)
+        print(f"wrote {plot}")
+    return res
 
 
 def main(argv=None):
@@ -108,29 +85,9 @@ def main(argv=None):
         log = actuator_data.read_log(args.data, rate_hz=args.rate, expect_rate=args.expect_rate)
     except actuator_data.LogError as exc:
         fail(str(exc))
-    n = log.tau.shape[0] * log.tau.shape[1]
-    print(f"log: {log.tau.shape[0]} run(s), {n:,} samples per joint, {len(log.joint_names)} joints, {log.rate_hz:g} Hz")
-    t0 = time.perf_counter()
-    res = actuator_data.train(log, epochs=args.epochs, batch=args.batch, lr=args.lr, patience=args.patience,
-                              seed=args.seed, steps_per_epoch=args.steps_per_epoch, progress=not args.no_progress)
-    v = res.val
-    print(f"trained {res.epochs} epochs in {time.perf_counter() - t0:.1f}s; validation split:")
-    print(f"{'joint':<14}{'RMS net':>10}{'RMS ideal':>11}{'MAE net':>10}{'MAE ideal':>11}  [Nm]")
-    for j, name in enumerate(log.joint_names):
-        print(f"{name:<14}{v['rms'][j]:>10.4f}{v['rms_ideal'][j]:>11.4f}{v['mae'][j]:>10.4f}{v['mae_ideal'][j]:>11.4f}")
-    print(f"{'mean':<14}{v['rms'].mean():>10.4f}{v['rms_ideal'].mean():>11.4f}{v['mae'].mean():>10.4f}"
-          f"{v['mae_ideal'].mean():>11.4f}   (paper: MAE 0.297 net vs 0.578 ideal)")
-    meta = {"data": str(args.data), "epochs": res.epochs, "seed": args.seed, "history_log": res.history,
-            "val": {k: np.asarray(x).tolist() for k, x in v.items()}}
-    path = an.save(args.out, res.net, meta)
-    print(f"wrote {path}")
-    if args.plot:
-        from drsmc_jax import config as cfglib
-        twin_data = log.joint_names == cfglib.arm_from_config(cfglib.load_config()).joint_names
-        # on twin data, show a clean commanded step through the twin's drives (as in Fig. 3)
-        plot_validation(args.plot, res.net, twin_step_log() if twin_data else log)
-        print(f"wrote {args.plot}")
-    return res
+    return fit(log, str(args.data), args.out, plot=args.plot, seed=args.seed, progress=not args.no_progress,
+               epochs=args.epochs, batch=args.batch, lr=args.lr, patience=args.patience,
+               steps_per_epoch=args.steps_per_epoch)
 
 
 if __name__ == "__main__":
