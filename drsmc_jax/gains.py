@@ -189,7 +189,7 @@ def check_gains_doc(doc, ctrl: base.Controller, nj, *, joint_names=None, dtype=N
                 probs.append(f"field 'joints[{j}]': got {joints[j]!r}, expected {joint_names[j]!r}{more}; "
                              f"the arm's joints, in order, are {list(joint_names)}")
     params = doc.get("params")
-    fields = ctrl.params_type._fields
+    fields = base.leaf_names(ctrl.params_type)
     arrays = {}
     if isinstance(params, dict):
         unknown = sorted(set(params) - set(fields))
@@ -208,7 +208,7 @@ def check_gains_doc(doc, ctrl: base.Controller, nj, *, joint_names=None, dtype=N
     if probs:
         raise GainsError(probs[0] if len(probs) == 1 else f"{len(probs)} problems: " + "; ".join(probs))
     if not stability:
-        return ctrl.params_type(**arrays)
+        return base.from_flat(ctrl.params_type, arrays)
     try:
         return base.params_from_dict(ctrl, arrays, nj, dtype)
     except ValueError as exc:  # the controller's own check names the gain
@@ -225,8 +225,8 @@ def save_gains(path, ctrl: base.Controller, params, joint_names, *, objective=No
     units = CONTROLLER_UNITS.get(ctrl.name, {})  # "" only for a controller without a table (a wrapper)
     doc = {
         "schema": SCHEMA, "controller": ctrl.name, "joints": list(joint_names),
-        "params": {f: np.asarray(getattr(params, f), np.float64).tolist() for f in ctrl.params_type._fields},
-        "units": {f: units.get(f, "") for f in ctrl.params_type._fields},
+        "params": {f: np.asarray(v, np.float64).tolist() for f, v in base.to_flat(params).items()},
+        "units": {f: units.get(f, "") for f in base.leaf_names(ctrl.params_type)},
         "objective": io_util.strict_json(objective, {"inf": "infeasible"}),
         "meta": io_util.strict_json({"package_version": __version__, **(meta or {})}),
     }

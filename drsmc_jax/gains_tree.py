@@ -1,7 +1,8 @@
-"""Units of every controller parameter, from the control laws, and the nested view of a
-controller's gains: {part: {field: {"value", "unit"}}} (`nested`, `flat`) with dotted
-names ("td.r0") at the boundaries (`to_dotted`, `from_dotted`). The gains file keeps
-flat "params" and "units" (drsmc_jax.gains)."""
+"""Units of every controller parameter, from the control laws, one table per params part
+(the parts of drsmc_jax.controllers, checked to match), and a controller's gains with
+their units: {part: {field: {"value", "unit"}}} (`nested`, `flat`) with dotted names
+("td.r0") at the boundaries (`to_dotted`, `from_dotted`). The gains file keeps flat
+"params" and "units" by leaf name (drsmc_jax.gains)."""
 from __future__ import annotations
 
 from drsmc_jax.controllers import base
@@ -34,13 +35,14 @@ UNITS = CONTROLLER_UNITS["pid"]  # the PID's, as before
 
 
 def _groups(ctrl: base.Controller) -> dict:
-    """GROUPS[ctrl.name], checked to partition ctrl's params (each field in exactly one group)."""
+    """GROUPS[ctrl.name], checked to be ctrl's params parts, each with its fields, in order."""
     if ctrl.name not in GROUPS:
         raise _error(f"no unit table for controller {ctrl.name!r}; known: {sorted(GROUPS)}")
     groups = GROUPS[ctrl.name]
-    listed = [f for fs in groups.values() for f in fs]
-    if sorted(listed) != sorted(ctrl.params_type._fields):
-        raise _error(f"the groups of {ctrl.name!r} list {listed}, its params are {list(ctrl.params_type._fields)}")
+    want = {g: list(fs) for g, fs in groups.items()}
+    have = {g: list(t._fields) for g, t in base.parts(ctrl.params_type).items()}
+    if list(want.items()) != list(have.items()):
+        raise _error(f"the unit groups of {ctrl.name!r} are {want}, its params parts are {have}")
     return groups
 
 
@@ -49,7 +51,7 @@ def nested(ctrl: base.Controller, params) -> dict:
 
     Values are params' own (not copied, any array type); `flat` is the inverse.
     """
-    return {g: {f: {"value": getattr(params, f), "unit": u} for f, u in fs.items()}
+    return {g: {f: {"value": getattr(getattr(params, g), f), "unit": u} for f, u in fs.items()}
             for g, fs in _groups(ctrl).items()}
 
 
@@ -72,7 +74,7 @@ def flat(ctrl: base.Controller, tree: dict):
             probs.append(f"field '{k}': unit {leaf['unit']!r}, expected {want[k]!r}")
     if probs:
         raise _error(f"{ctrl.name} gains tree: " + "; ".join(probs))
-    return ctrl.params_type(**{k.split(".")[-1]: got[k]["value"] for k in want})
+    return base.from_flat(ctrl.params_type, {k.split(".")[-1]: got[k]["value"] for k in want})
 
 
 def _is_leaf(v) -> bool:

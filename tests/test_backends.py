@@ -11,6 +11,7 @@ import pytest
 
 from drsmc_jax import config as cfglib
 from drsmc_jax import controllers, robust, tune
+from drsmc_jax.controllers import base as cbase
 from drsmc_jax.loop import make_rollout
 from drsmc_jax.plant import PlantState, physics_step, resolve_backend
 from tests import refs
@@ -67,9 +68,9 @@ def test_perturbed_plant_and_gradient_agree(arms, cfg):
         c = controllers.make("pid", a)
         p = cfglib.default_gains(cfg, c, a.nj, a)
         run = robust.make_plant_rollout(a, c, 300, sensor=cfglib.sensor_from_config(cfg), record=("q",))
-        loss = lambda kp: jnp.sum(run(p._replace(kp=kp), sc, heavy).q[-1] ** 2)  # noqa: E731
+        loss = lambda kp: jnp.sum(run(cbase.replace(p, kp=kp), sc, heavy).q[-1] ** 2)  # noqa: E731
         jrun = jax.jit(run)
-        res[b] = (np.asarray(jrun(p, sc, heavy).q), np.asarray(jax.jit(jax.grad(loss))(p.kp)),
+        res[b] = (np.asarray(jrun(p, sc, heavy).q), np.asarray(jax.jit(jax.grad(loss))(p.law.kp)),
                   np.asarray(jrun(p, sc, base).q))
     np.testing.assert_allclose(res["fused"][0], res["mjx"][0], rtol=0, atol=1e-10)
     np.testing.assert_allclose(res["fused"][1], res["mjx"][1], rtol=1e-7, atol=1e-9)

@@ -1,11 +1,14 @@
 """Gains units, the save/load round trip and the nested view (no rollouts)."""
 import json
 
+import jax
 import numpy as np
 import pytest
 
 from drsmc_jax import config as cfglib
 from drsmc_jax import controllers, gains
+from drsmc_jax.controllers import base as cbase
+from drsmc_jax.controllers import drsmc as drsmc_mod
 from drsmc_jax.controllers import ladrc as ladrc_mod
 from drsmc_jax.controllers import smc as smc_mod
 from drsmc_jax.eso import ESOParams
@@ -33,8 +36,7 @@ def test_registered_controllers_are_the_tabled_ones():
 def test_every_field_has_a_unit_and_the_file_writes_it(tmp_path, made, arm, name):
     c, p = made[name]
     units = gains.CONTROLLER_UNITS[name]
-    assert list(units) == sorted(units, key=c.params_type._fields.index)  # no extra, field order
-    assert set(units) == set(c.params_type._fields)
+    assert tuple(units) == cbase.leaf_names(c.params_type)  # no extra, pytree order
     assert all(isinstance(u, str) and u for u in units.values()), units
     doc = json.loads(save_gains(tmp_path / f"{name}.json", c, p, arm.joint_names).read_text())
     assert doc["units"] == units and set(doc["units"]) == set(doc["params"])
@@ -60,9 +62,9 @@ def test_unit_values_from_the_laws():
 def test_save_load_roundtrip_is_exact(tmp_path, made, arm, name):
     c, p = made[name]
     back = load_gains(save_gains(tmp_path / f"{name}.json", c, p, arm.joint_names), c, arm)
-    assert type(back) is c.params_type
-    for f in c.params_type._fields:
-        a, b = np.asarray(getattr(p, f)), np.asarray(getattr(back, f))
+    assert type(back) is c.params_type and jax.tree_util.tree_structure(back) == jax.tree_util.tree_structure(p)
+    for f in cbase.leaf_names(c.params_type):
+        a, b = np.asarray(cbase.get(p, f)), np.asarray(cbase.get(back, f))
         assert a.shape == b.shape == (arm.nj,) and a.dtype == b.dtype, f
         np.testing.assert_array_equal(b, a, err_msg=f)
 
@@ -73,16 +75,16 @@ def test_nested_partitions_and_inverts(made, name):
     tree = gains.nested(c, p)
     assert list(tree) == list(gains.GROUPS[name])
     leaves = [f for g in tree.values() for f in g]
-    assert sorted(leaves) == sorted(c.params_type._fields) and len(leaves) == len(set(leaves))
-    for g, fs in tree.items():
+    assert tuple(leaves) == cbase.leaf_names(c.params_type)
+    for g, fs in tree.items():  # the tree is the params' own parts
         for f, leaf in fs.items():
-            assert leaf["value"] is getattr(p, f) and leaf["unit"] == gains.CONTROLLER_UNITS[name][f]
+            assert leaf["value"] is getattr(getattr(p, g), f) and leaf["unit"] == gains.CONTROLLER_UNITS[name][f]
     back = gains.flat(c, tree)
     assert type(back) is c.params_type
-    for a, b in zip(back, p):
+    for a, b in zip(jax.tree_util.tree_leaves(back), jax.tree_util.tree_leaves(p)):
         assert a is b
     dotted = gains.to_dotted(tree)
-    assert len(dotted) == len(c.params_type._fields) and all(k.count(".") == 1 for k in dotted)
+    assert len(dotted) == len(leaves) and all(k.count(".") == 1 for k in dotted)
     assert gains.from_dotted(dotted) == tree
     assert gains.flat(c, gains.from_dotted(dotted)) == back
 
@@ -93,7 +95,10 @@ def test_groups_follow_the_laws():
     assert set(g["drsmc"]["eso"]) == set(ESOParams._fields)
     assert set(g["drsmc"]["bound"]) == {"sigma3", "f_u", "f_l", "tau_z1", "t0"}
     assert set(g["ladrc"]["law"]) == {"b0", "kp", "kd"} and set(g["pid"]["law"]) == {"kp", "ki", "kd"}
-    assert ladrc_mod.LADRCParams._fields[:5] == smc_mod.SMCParams._fields[:5] == TDParams._fields
+    # the parts are shared types, not copies of their fields
+    assert cbase.parts(ladrc_mod.LADRCParams)["td"] is cbase.parts(smc_mod.SMCParams)["td"] is TDParams
+    assert cbase.parts(ladrc_mod.LADRCParams)["eso"] is cbase.parts(drsmc_mod.DRSMCParams)["eso"] is ESOParams
+    assert cbase.parts(smc_mod.SMCParams)["law"] is cbase.parts(drsmc_mod.DRSMCParams)["law"]
 
 
 def test_flat_refuses_a_wrong_tree(made):

@@ -13,6 +13,7 @@ import pytest
 
 from drsmc_jax import config as cfglib
 from drsmc_jax import controllers, gains, io_util
+from drsmc_jax.controllers import base as cbase
 from drsmc_jax.gains import GainsError, load_gains, save_gains
 
 
@@ -113,7 +114,7 @@ def test_gains_range_follows_the_run_dtype(tmp_path, good, arm, pid):
     d["params"]["kp"] = 1e39
     p = tmp_path / "g.json"
     p.write_text(json.dumps(d))
-    assert np.all(np.asarray(load_gains(p, pid, arm, dtype=np.float64).kp) == 1e39)
+    assert np.all(np.asarray(load_gains(p, pid, arm, dtype=np.float64).law.kp) == 1e39)
     with pytest.raises(GainsError, match="largest float32"):
         load_gains(p, pid, arm, dtype=np.float32)
 
@@ -149,7 +150,7 @@ def test_old_gains_file_without_kf_names_the_field(tmp_path, cfg, arm):
 
 
 def test_save_refuses_what_load_would_refuse(tmp_path, arm, pid, pid_gains):
-    bad = pid_gains._replace(kp=np.full(arm.nj, np.nan))
+    bad = cbase.replace(pid_gains, kp=np.full(arm.nj, np.nan))
     with pytest.raises(GainsError, match=r"not writing .*field 'params\.kp\[0\]': got nan"):
         save_gains(tmp_path / "g.json", pid, bad, arm.joint_names)
     assert list(tmp_path.iterdir()) == []
@@ -167,7 +168,7 @@ def test_schema_is_published_and_matches_what_is_written(tmp_path, cfg, arm):
         doc = json.loads(p.read_text(), parse_constant=lambda s: pytest.fail(f"non-strict JSON {s}"))
         jsonschema.validate(doc, schema)
         back = load_gains(p, c, arm)
-        assert back._fields == c.params_type._fields
+        assert type(back) is c.params_type
 
 
 # ------------------------------------------------------------------ configs

@@ -7,6 +7,7 @@ import pytest
 
 from drsmc_jax import config as cfglib
 from drsmc_jax import signals
+from drsmc_jax.controllers import base as cbase
 from drsmc_jax.loop import ALL_FIELDS, Scenario, SensorConfig, make_rollout, stack_scenarios
 from tests.refs import c_physics_step, square_reference
 from tests.test_pid import np_pid
@@ -39,7 +40,7 @@ def test_closed_loop_matches_c_engine_with_numpy_pid(arm, pid, pid_gains, batche
     d = mujoco.MjData(arm.mj_model)
     d.qpos[:] = q0
     qs = []
-    gains = [np.asarray(g) for g in pid_gains]
+    gains = [np.asarray(g) for g in jax.tree_util.tree_leaves(pid_gains)]  # kp, ki, kd, tf
     q_prev = q0.copy()
     e_seq = []
     tau_ref = []
@@ -61,7 +62,7 @@ def test_closed_loop_matches_c_engine_with_numpy_pid(arm, pid, pid_gains, batche
 
 def test_records_and_divergence_is_isolated(arm, pid, pid_gains, batched, cfg):
     q0 = np.deg2rad(np.asarray(cfg["arm"]["q0_deg"]))
-    bad = pid_gains._replace(kp=pid_gains.kp * jnp.nan)  # a NaN gain: non-finite command
+    bad = cbase.replace(pid_gains, kp=pid_gains.law.kp * jnp.nan)  # a NaN gain: non-finite command
     params = _stack_params([pid_gains, bad, pid_gains])
     scs = stack_scenarios([_scenario(arm, q0), _scenario(arm, q0), _scenario(arm, q0, amp=-12.0)])
     tr = batched(params, scs)

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from drsmc_jax import controllers
+from drsmc_jax.controllers import base as cbase
 from drsmc_jax.controllers.base import Obs
 from drsmc_jax.gains import GainsError
 
@@ -30,7 +31,7 @@ def test_pid_matches_numpy_with_saturation(arm, pid, rng):
     B, T = 4, 300
     kp = rng.uniform(50, 2000, (B, 6)); ki = rng.uniform(0, 800, (B, 6)); kd = rng.uniform(0, 50, (B, 6))
     tf = rng.uniform(0, 0.01, (B, 6))
-    params = pid.params_type(kp, ki, kd, tf)
+    params = cbase.from_flat(pid.params_type, dict(kp=kp, ki=ki, kd=kd, tf=tf))
     q_ref = rng.uniform(-0.3, 0.3, (B, T, 6)); q = rng.uniform(-0.3, 0.3, (B, T, 6))
 
     def run(p, qr, qm):

@@ -1,5 +1,6 @@
 """Objectives against NumPy references; the tuning stages on tiny budgets; resume; refinement."""
 import json
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -8,6 +9,7 @@ import pytest
 
 from drsmc_jax import config as cfglib
 from drsmc_jax import controllers, eso as eso_lib, ga, objectives, tune
+from drsmc_jax.controllers import base as cbase
 from drsmc_jax.gains import load_gains
 from drsmc_jax.loop import make_rollout, stack_scenarios
 
@@ -157,7 +159,7 @@ def test_diverged_and_infeasible_candidates_score_inf(arm):
     s = tune.settings_from_config(cfg)
     st = tune.law_stage(arm, cfg, "pid", s)
     good = st.base
-    bad_nan = good._replace(kp=good.kp.at[2].set(jnp.nan))
+    bad_nan = cbase.replace(good, kp=good.law.kp.at[2].set(jnp.nan))
     params = jax.tree_util.tree_map(lambda *x: jnp.stack(x), good, bad_nan)
     J = np.asarray(st.evaluate(params))
     assert np.all(np.isfinite(J[0])) and np.all(np.isinf(J[1]))
@@ -165,8 +167,9 @@ def test_diverged_and_infeasible_candidates_score_inf(arm):
     # are infeasible: the GA's fitness is inf there, without crashing the batch
     est = tune.eso_stage(arm, cfg, "drsmc", s)
     b = est.base
-    unstable = b._replace(beta3=b.beta1 * b.beta2 * 2.0)
-    slow = b._replace(beta3=b.beta3.at[1].set(0.5 * dict(s.eso_dist_bw_min)["drsmc"] * b.beta2[1]))
+    e = b.eso
+    unstable = cbase.replace(b, beta3=e.beta1 * e.beta2 * 2.0)
+    slow = cbase.replace(b, beta3=e.beta3.at[1].set(0.5 * dict(s.eso_dist_bw_min)["drsmc"] * e.beta2[1]))
     ok = np.asarray(est.feasible(jax.tree_util.tree_map(lambda *x: jnp.stack(x), b, unstable, slow)))
     assert ok[0].all() and not ok[1].any() and ok[2].tolist() == [True, False] + [True] * 4
     genes = jnp.stack([jnp.asarray(tune.encode(est.space, p)) for p in (b, unstable, slow)])
@@ -241,27 +244,34 @@ def test_select_skips_infeasible_candidates_but_scores_the_start_as_it_is():
     np.testing.assert_allclose(out, [[0.21]])
 
 
+class _GuardLaw(NamedTuple):
+    beta1: jax.Array
+    kp: jax.Array
+
+
+class _GuardP(NamedTuple):  # a params pytree of one part, as the controllers' are
+    law: _GuardLaw
+
+
 def test_guard_never_returns_worse_than_the_start_on_any_joint():
-    from collections import namedtuple
-    P = namedtuple("P", ["beta1", "kp"])
-    start = P(jnp.array([1.0, 1.0, 1.0]), jnp.array([5.0, 5.0, 5.0]))
-    tuned = P(jnp.array([2.0, 9.0, 2.0]), jnp.array([5.0, 5.0, 5.0]))
+    start = _GuardP(_GuardLaw(jnp.array([1.0, 1.0, 1.0]), jnp.array([5.0, 5.0, 5.0])))
+    tuned = _GuardP(_GuardLaw(jnp.array([2.0, 9.0, 2.0]), jnp.array([5.0, 5.0, 5.0])))
 
     def evaluate(p):  # J_e per joint: beta1 = 2 helps every joint, 9 ruins joint 1
-        b = np.asarray(p.beta1)
+        b = np.asarray(p.law.beta1)
         return np.where(b == 9.0, 100.0, np.where(b == 2.0, 0.5, 1.0))
 
     g = tune.guard(evaluate, start, {"tuned": tuned}, mix_fields=("beta1",))
-    np.testing.assert_allclose(g.params.beta1, [2.0, 1.0, 2.0])
+    np.testing.assert_allclose(g.params.law.beta1, [2.0, 1.0, 2.0])
     assert "joints [1, 3]" in g.label and np.all(g.J_kept <= g.J_start)
     # helping everywhere: kept as it is; hurting everywhere: the start
-    g = tune.guard(evaluate, start, {"tuned": tuned._replace(beta1=jnp.array([2.0, 2.0, 2.0]))}, ("beta1",))
-    assert g.label == "tuned" and np.all(np.asarray(g.params.beta1) == 2.0)
-    g = tune.guard(evaluate, start, {"tuned": tuned._replace(beta1=jnp.array([9.0, 9.0, 9.0]))}, ("beta1",))
+    g = tune.guard(evaluate, start, {"tuned": cbase.replace(tuned, beta1=jnp.array([2.0, 2.0, 2.0]))}, ("beta1",))
+    assert g.label == "tuned" and np.all(np.asarray(g.params.law.beta1) == 2.0)
+    g = tune.guard(evaluate, start, {"tuned": cbase.replace(tuned, beta1=jnp.array([9.0, 9.0, 9.0]))}, ("beta1",))
     assert g.label == "start"
 
     def coupled(p):  # joints coupled: a mix that helps each joint alone hurts joint 0 as a whole
-        b = np.asarray(p.beta1)
+        b = np.asarray(p.law.beta1)
         mixed = (b[:, 0] != b[:, 1])[:, None]
         return np.where(mixed, np.array([3.0, 0.5, 1.0]), np.where(b == 2.0, 0.5, np.where(b == 9.0, 100.0, 1.0)))
 
@@ -275,7 +285,7 @@ def test_boundary_layer_bound_makes_chattering_laws_infeasible(arm):
     st = tune.law_stage(arm, cfg, "smc", s)
     b = st.base
     assert float(np.max(np.asarray(tune.boundary_layer_gain(b, arm.dt)))) <= s.bl_gain_max
-    loud = b._replace(phi=b.phi.at[4].set(0.001))  # dt (k + xi/phi) = 5 on joint 5
+    loud = cbase.replace(b, phi=b.law.phi.at[4].set(0.001))  # dt (k + xi/phi) = 5 on joint 5
     both = jax.tree_util.tree_map(lambda *x: jnp.stack(x), b, loud)
     ok = np.asarray(st.feasible(both))
     assert ok[0].all() and not ok[1, 4] and np.delete(ok[1], 4).all()
@@ -297,7 +307,7 @@ def test_resume_refuses_any_changed_setting_and_names_it(tmp_path, capsys):
     ctrl = controllers.make("pid", arm)
     p = cfglib.default_gains(cfglib.load_config(), ctrl, arm.nj, arm)
     from drsmc_jax.gains import save_gains
-    save_gains(base, ctrl, p._replace(kp=p.kp * 1.5), arm.joint_names)
+    save_gains(base, ctrl, cbase.replace(p, kp=p.law.kp * 1.5), arm.joint_names)
     for extra, named in ((["--set", "tune.law_weights.l2=100"], "config.tune.law_weights.l2"),
                          (["--set", "arm.friction=sign"], "config.arm.friction"),
                          (["--base", str(base)], "start.kp")):

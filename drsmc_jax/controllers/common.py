@@ -1,13 +1,33 @@
-"""Pieces shared by the TD-based controllers: sgn with boundary layer, the
-sliding surface and reaching law, derivative filter, TD checks."""
+"""Pieces shared by the controllers: the params parts more than one law has (the
+TD's and the ESO's are drsmc_jax.td.TDParams and drsmc_jax.eso.ESOParams), sgn with
+boundary layer, the derivative filter, the friction feed-forward, gain checks."""
 from __future__ import annotations
 
+from typing import NamedTuple
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-from drsmc_jax.td import TDParams
+from drsmc_jax.controllers import base
 
-TD_FIELDS = TDParams._fields
+
+class Sliding(NamedTuple):
+    """Surface s = c1 e1 + e2 (Eq. 15) and reaching law ds/dt = -xi sgn(s) - k s (Eq. 16)."""
+    c1: jax.Array  # (nj,) 1/s, surface slope
+    xi: jax.Array  # (nj,) rad/s^2, switching gain
+    k: jax.Array  # (nj,) 1/s, proportional reaching gain
+    phi: jax.Array  # (nj,) rad/s, boundary layer (0: exact sgn)
+
+
+class Filter(NamedTuple):
+    tf: jax.Array  # (nj,) s, low-pass time constant of a difference (0: none)
+
+
+class FeedForward(NamedTuple):
+    kf: jax.Array  # (nj,) friction feed-forward scale (1: Eq. 28 nominal, 0: off)
+
+
 SWITCH_MODES = ("sign", "tanh")
 # Velocity scale [rad/s] of the friction feed-forward's sgn: the TD's velocity
 # decays smoothly to zero at a step's end, and an exact sgn there would flip
@@ -38,10 +58,6 @@ def switch(s, phi, mode: str = "sign"):
     return jnp.where(phi > 0, jnp.clip(s / safe, -1.0, 1.0), jnp.sign(s))
 
 
-def td_params(p) -> TDParams:
-    return TDParams(*(getattr(p, f) for f in TD_FIELDS))
-
-
 def diff_filter(y, y_prev, d_prev, started, tf, dt: float):
     """Low-passed backward difference (time constant tf): a velocity estimate from angles."""
     raw = jnp.where(started, (y - y_prev) / dt, 0.0)
@@ -51,7 +67,7 @@ def diff_filter(y, y_prev, d_prev, started, tf, dt: float):
 
 def check_positive(p, fields, who: str, strict: bool = False) -> None:
     for f in fields:
-        v = np.asarray(getattr(p, f))
+        v = np.asarray(base.get(p, f))
         ok = v > 0 if strict else v >= 0
         if not np.all(ok):
             raise ValueError(f"{who} gains: '{f}' must be {'>' if strict else '>='} 0, got {v.tolist()}")

@@ -18,30 +18,26 @@ import numpy as np
 from drsmc_jax import eso as eso_lib
 from drsmc_jax import td as td_lib
 from drsmc_jax.controllers.base import Controller, Obs, register
-from drsmc_jax.controllers.common import check_positive, friction_feedforward, law_reference, td_params
+from drsmc_jax.controllers.common import FeedForward, Sliding, check_positive, friction_feedforward, law_reference
 from drsmc_jax.controllers.smc import _law_setup, _reach
 from drsmc_jax.linalg import matvec, spd_solve
 
 
-class DRSMCParams(NamedTuple):
-    r0: jax.Array
-    h0: jax.Array
-    c: jax.Array
-    r1: jax.Array
-    c2: jax.Array
-    beta1: jax.Array
-    beta2: jax.Array
-    beta3: jax.Array
-    c1: jax.Array
-    xi: jax.Array
-    k: jax.Array
-    phi: jax.Array
+class Bound(NamedTuple):
+    """The bound term f'_c of Eq. 19."""
     sigma3: jax.Array  # (nj,) rad/s^2, ESO error bound (Eq. 13)
     f_u: jax.Array  # (nj,) rad/s^2, upper bound of the initial-state error
     f_l: jax.Array  # (nj,) rad/s^2, lower bound (f_u >= f_l)
     tau_z1: jax.Array  # (nj,) s, decay time of zeta1
     t0: jax.Array  # (nj,) s, switch-off time of zeta2, zeta3
-    kf: jax.Array  # (nj,) friction feed-forward scale (1: Eq. 28 nominal, 0: off)
+
+
+class DRSMCParams(NamedTuple):
+    td: td_lib.TDParams
+    eso: eso_lib.ESOParams
+    law: Sliding
+    bound: Bound
+    feedforward: FeedForward
 
 
 class DRSMCState(NamedTuple):
@@ -57,22 +53,22 @@ def make_drsmc(arm, *, td_eps: float = 0.0, switch_mode: str = "sign", nominal_m
     dt, u_max, nom, fc1, fc2 = _law_setup(arm, switch_mode, nominal_model, nominal_method)
 
     def init(p: DRSMCParams, q0):
-        e = eso_lib.ESOParams(p.beta1, p.beta2, p.beta3)
-        return DRSMCState(td_lib.td_init(q0), eso_lib.eso_init(e, q0, dt), jnp.zeros_like(q0))
+        return DRSMCState(td_lib.td_init(q0), eso_lib.eso_init(p.eso, q0, dt), jnp.zeros_like(q0))
 
     def update(p: DRSMCParams, s: DRSMCState, obs: Obs):
-        td = td_lib.td_update(td_params(p), s.td, obs.q_ref, dt, td_eps)
+        td = td_lib.td_update(p.td, s.td, obs.q_ref, dt, td_eps)
         es = eso_lib.eso_update(s.eso, s.b0u_prev, obs.q)
         z = es.z
         z2, z3 = z[:, 1], z[:, 2]
         r1, r2, r3 = law_reference(td, obs)
         e1, e2 = r1 - obs.q, r2 - z2
-        sv, sw, v = _reach(p.c1, p.xi, p.k, p.phi, e1, e2, switch_mode)
-        zeta1 = jnp.exp(-obs.t / p.tau_z1)
-        zeta23 = jnp.where(obs.t < p.t0, 1.0, 0.0)
-        bound = (zeta1 * p.sigma3 + zeta23 * p.f_u) * sw - zeta23 * p.f_l
+        sv, sw, v = _reach(p.law, e1, e2, switch_mode)
+        b = p.bound
+        zeta1 = jnp.exp(-obs.t / b.tau_z1)
+        zeta23 = jnp.where(obs.t < b.t0, 1.0, 0.0)
+        bound = (zeta1 * b.sigma3 + zeta23 * b.f_u) * sw - zeta23 * b.f_l
         D, h = nom.lists(obs.q, z2)
-        tau_fw = friction_feedforward(p.kf, fc1, fc2, r2)
+        tau_fw = friction_feedforward(p.feedforward.kf, fc1, fc2, r2)
         u = jnp.clip(matvec(D, v + r3 - z3 + bound) + h + tau_fw, -u_max, u_max)
         b0u = spd_solve(D, u - h - tau_fw)  # D is SPD: unrolled Cholesky, no LAPACK call per step
         aux = {"z1": z[:, 0], "z2": z2, "z3": z3, "s": sv, "b0u": b0u,
@@ -80,12 +76,12 @@ def make_drsmc(arm, *, td_eps: float = 0.0, switch_mode: str = "sign", nominal_m
         return u, DRSMCState(td, es, b0u), aux
 
     def check(p: DRSMCParams) -> None:
-        td_lib.td_check(td_params(p), dt, "drsmc")
-        eso_lib.check(eso_lib.ESOParams(p.beta1, p.beta2, p.beta3), "drsmc")
+        td_lib.td_check(p.td, dt, "drsmc")
+        eso_lib.check(p.eso, "drsmc")
         check_positive(p, ("c1", "tau_z1"), "drsmc", strict=True)
         check_positive(p, ("xi", "k", "phi", "sigma3", "f_u", "t0", "kf"), "drsmc")
-        if not np.all(np.asarray(p.f_u) >= np.asarray(p.f_l)):
-            raise ValueError(f"drsmc gains: need f_u >= f_l, got f_u={np.asarray(p.f_u).tolist()}, "
-                             f"f_l={np.asarray(p.f_l).tolist()}")
+        if not np.all(np.asarray(p.bound.f_u) >= np.asarray(p.bound.f_l)):
+            raise ValueError(f"drsmc gains: need f_u >= f_l, got f_u={np.asarray(p.bound.f_u).tolist()}, "
+                             f"f_l={np.asarray(p.bound.f_l).tolist()}")
 
     return Controller("drsmc", DRSMCParams, init, update, check)

@@ -7,14 +7,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from drsmc_jax.controllers.base import Controller, Obs, register, require
+from drsmc_jax.controllers.base import Controller, Obs, register
+from drsmc_jax.controllers.common import Filter, check_positive
 
 
-class PIDParams(NamedTuple):
+class PIDLaw(NamedTuple):
     kp: jax.Array  # (nj,) Nm/rad
     ki: jax.Array  # (nj,) Nm/(rad s)
     kd: jax.Array  # (nj,) Nm s/rad
-    tf: jax.Array  # (nj,) s, derivative low-pass time constant (0: none)
+
+
+class PIDParams(NamedTuple):
+    law: PIDLaw
+    filter: Filter  # the derivative's low-pass
 
 
 class PIDState(NamedTuple):
@@ -27,9 +32,10 @@ class PIDState(NamedTuple):
 def pid_update_math(params: PIDParams, state: PIDState, e, dt: float, u_max):
     """One PID step on error e = q_d - q. Returns (u, new_state, u_unsaturated)."""
     de = jnp.where(state.started, (e - state.e_prev) / dt, 0.0)
-    alpha = dt / (params.tf + dt)
+    g = params.law
+    alpha = dt / (params.filter.tf + dt)
     d_filt = jnp.where(state.started, state.d_filt + alpha * (de - state.d_filt), 0.0)
-    u_raw = params.kp * e + params.ki * state.integral + params.kd * d_filt
+    u_raw = g.kp * e + g.ki * state.integral + g.kd * d_filt
     u = jnp.clip(u_raw, -u_max, u_max)
     # Anti-windup: freeze the integral while saturated and e pushes further in.
     windup = (jnp.abs(u_raw) >= u_max) & (e * u_raw > 0)
@@ -53,7 +59,6 @@ def make_pid(arm, *, u_max=None) -> Controller:
                           "dref": jnp.broadcast_to(obs.dq_ref, e.shape)}
 
     def check(p: PIDParams) -> None:
-        for f in ("kp", "ki", "kd", "tf"):
-            require(np.asarray(getattr(p, f)) >= 0, f"pid gains: '{f}' must be >= 0, got {np.asarray(getattr(p, f)).tolist()}")
+        check_positive(p, ("kp", "ki", "kd", "tf"), "pid")
 
     return Controller("pid", PIDParams, init, update, check)

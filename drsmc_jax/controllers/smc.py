@@ -20,24 +20,17 @@ import numpy as np
 
 from drsmc_jax import td as td_lib
 from drsmc_jax.controllers.base import Controller, Obs, register
-from drsmc_jax.controllers.common import (SWITCH_MODES, check_positive, diff_filter, friction_feedforward,
-                                         law_reference, switch, td_params)
+from drsmc_jax.controllers.common import (SWITCH_MODES, FeedForward, Filter, Sliding, check_positive, diff_filter,
+                                         friction_feedforward, law_reference, switch)
 from drsmc_jax.linalg import matvec
 from drsmc_jax.nominal import make_nominal
 
 
 class SMCParams(NamedTuple):
-    r0: jax.Array
-    h0: jax.Array
-    c: jax.Array
-    r1: jax.Array
-    c2: jax.Array
-    c1: jax.Array  # (nj,) 1/s, surface slope
-    xi: jax.Array  # (nj,) rad/s^2, switching gain
-    k: jax.Array  # (nj,) 1/s, proportional reaching gain
-    phi: jax.Array  # (nj,) rad/s, boundary layer (0: exact sgn)
-    tf: jax.Array  # (nj,) s, velocity filter time constant
-    kf: jax.Array  # (nj,) friction feed-forward scale (1: Eq. 28 nominal, 0: off)
+    td: td_lib.TDParams
+    law: Sliding
+    filter: Filter  # of the velocity estimate
+    feedforward: FeedForward
 
 
 class SMCState(NamedTuple):
@@ -47,10 +40,10 @@ class SMCState(NamedTuple):
     started: jax.Array
 
 
-def _reach(c1, xi, k, phi, e1, e2, mode):
-    s = c1 * e1 + e2
-    sw = switch(s, phi, mode)
-    return s, sw, c1 * e2 + xi * sw + k * s
+def _reach(g: Sliding, e1, e2, mode):
+    s = g.c1 * e1 + e2
+    sw = switch(s, g.phi, mode)
+    return s, sw, g.c1 * e2 + g.xi * sw + g.k * s
 
 
 def _law_setup(arm, switch_mode: str, nominal_model, nominal_method: str):
@@ -71,20 +64,20 @@ def make_smc(arm, *, td_eps: float = 0.0, switch_mode: str = "sign", nominal_mod
         return SMCState(td_lib.td_init(q0), q0, z, jnp.asarray(False))
 
     def update(p: SMCParams, s: SMCState, obs: Obs):
-        td = td_lib.td_update(td_params(p), s.td, obs.q_ref, dt, td_eps)
+        td = td_lib.td_update(p.td, s.td, obs.q_ref, dt, td_eps)
         r1, r2, r3 = law_reference(td, obs)
-        dq = diff_filter(obs.q, s.y_prev, s.dq, s.started, p.tf, dt)
+        dq = diff_filter(obs.q, s.y_prev, s.dq, s.started, p.filter.tf, dt)
         e1, e2 = r1 - obs.q, r2 - dq
-        sv, _, v = _reach(p.c1, p.xi, p.k, p.phi, e1, e2, switch_mode)
+        sv, _, v = _reach(p.law, e1, e2, switch_mode)
         D, h = nom.lists(obs.q, dq)
-        tau_fw = friction_feedforward(p.kf, fc1, fc2, r2)
+        tau_fw = friction_feedforward(p.feedforward.kf, fc1, fc2, r2)
         u = jnp.clip(matvec(D, v + r3) + h + tau_fw, -u_max, u_max)
         aux = {"s": sv, "dq": dq, "q1": td.q1, "q2": td.q2, "q3": td.q3, "ref": r1, "dref": r2,
                "tau_fw": tau_fw}
         return u, SMCState(td, obs.q, dq, jnp.asarray(True)), aux
 
     def check(p: SMCParams) -> None:
-        td_lib.td_check(td_params(p), dt, "smc")
+        td_lib.td_check(p.td, dt, "smc")
         check_positive(p, ("c1",), "smc", strict=True)
         check_positive(p, ("xi", "k", "phi", "tf", "kf"), "smc")
 

@@ -14,6 +14,7 @@ import jax
 import numpy as np
 
 from drsmc_jax import controllers
+from drsmc_jax.controllers import base as cbase
 from drsmc_jax.tune.gradient import refine
 from drsmc_jax.tune.search import GAResult, flatten, run_search
 from drsmc_jax.tune.selection import GuardResult, guard, select
@@ -46,7 +47,7 @@ def run_provenance(cfg: dict, arm, start, actuator=None, actuator_id: str = "") 
     return {"config": c, "arm_model": str(arm.path), "plant_backend": arm.backend,
             "actuator": "ideal" if actuator is None else getattr(actuator, "name", "given"),
             "actuator_id": actuator_id,
-            "start": {f: np.asarray(getattr(start, f)).tolist() for f in start._fields}}
+            "start": {f: np.asarray(v).tolist() for f, v in cbase.to_flat(start).items()}}
 
 
 def closed_loop_evaluate(arm, cfg: dict, settings: TuneSettings, stage: Stage, controller: str,

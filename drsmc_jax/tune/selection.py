@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from drsmc_jax.controllers import base as cbase
 from drsmc_jax.tune.search import GAResult
 from drsmc_jax.tune.space import stage_params
 from drsmc_jax.tune.stages import Stage
@@ -88,9 +89,9 @@ def guard(evaluate, start, candidates: dict, mix_fields=None) -> GuardResult:
         for lab, p, Jc in zip(labels[1:], plist[1:], J[1:]):
             keep = Jc <= J[0]
             if keep.any() and not keep.all():
-                mixes[f"{lab} on joints {(np.flatnonzero(keep) + 1).tolist()}, start elsewhere"] = start._replace(
-                    **{f: jnp.where(keep, jnp.asarray(getattr(p, f)), jnp.asarray(getattr(start, f)))
-                       for f in mix_fields})
+                mixes[f"{lab} on joints {(np.flatnonzero(keep) + 1).tolist()}, start elsewhere"] = cbase.replace(
+                    start, **{f: jnp.where(keep, jnp.asarray(cbase.get(p, f)), jnp.asarray(cbase.get(start, f)))
+                              for f in mix_fields})
         if mixes:
             Jm = np.asarray(evaluate(_stack(list(mixes.values()))))
             J = np.concatenate([J, np.where(np.isfinite(Jm), Jm, np.inf)], 0)

@@ -20,6 +20,7 @@ import numpy as np
 
 from drsmc_jax import controllers, eso as eso_lib, ga, objectives
 from drsmc_jax.config import ConfigError, default_gains, q0_from_config, sensor_from_config
+from drsmc_jax.controllers import base as cbase
 from drsmc_jax.linalg import spd_solve
 from drsmc_jax.loop import make_rollout
 from drsmc_jax.nominal import make_nominal
@@ -130,9 +131,8 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
 
     def replay(p, d):
         """J (nj,) of ESO params p ((nj,) leaves) on one excitation trace d."""
-        ep = eso_lib.ESOParams(p.beta1, p.beta2, p.beta3)
-        b0 = p.b0 if controller == "ladrc" else b0_model
-        st = eso_lib.eso_init(ep, d["y"][0], dt)
+        b0 = p.law.b0 if controller == "ladrc" else b0_model
+        st = eso_lib.eso_init(p.eso, d["y"][0], dt)
         T = d["y"].shape[0]
 
         def body(carry, k):
@@ -220,8 +220,8 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
 
     def loss(g, sc):
         p = assemble(base, space, space.decode(g))
-        if "phi" in p._fields and surrogate:  # the tanh surrogate needs a boundary layer
-            p = p._replace(phi=jnp.maximum(p.phi, settings.refine_phi_min))
+        if "phi" in cbase.leaf_names(type(p)) and surrogate:  # the tanh surrogate needs a boundary layer
+            p = cbase.replace(p, phi=jnp.maximum(p.law.phi, settings.refine_phi_min))
         (J, _), _ = srun(p, sc)
         return jnp.mean(J, axis=0)
 
