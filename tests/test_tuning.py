@@ -102,11 +102,11 @@ def test_eso_stage_replay_equals_explicit_observer(cfg, arm):
     for i in range(d["y"].shape[0]):
         y, u = d["y"][i], d["u"][i]
         def body(s_, k):
-            s_ = eso_lib.eso_update(s_, jnp.where(k > 0, p.b0 * u[k - 1], 0.0), y[k])
+            s_ = eso_lib.eso_update(s_, jnp.where(k > 0, p.law.b0 * u[k - 1], 0.0), y[k])
             return s_, s_.z
-        z = jax.lax.scan(body, eso_lib.eso_init(eso_lib.ESOParams(p.beta1, p.beta2, p.beta3), y[0], DT),
+        z = jax.lax.scan(body, eso_lib.eso_init(p.eso, y[0], DT),
                          jnp.arange(y.shape[0]))[1]
-        Js.append(np.asarray(objectives.eso_objective(z, d["q"][i], d["dq"][i], u, p.b0, DT, s.eso_w)[0]))
+        Js.append(np.asarray(objectives.eso_objective(z, d["q"][i], d["dq"][i], u, p.law.b0, DT, s.eso_w)[0]))
     np.testing.assert_allclose(got, np.mean(Js, axis=0), rtol=1e-9)
 
 
@@ -199,16 +199,27 @@ def test_gradient_refinement_matches_fd_and_descends(arm):
     np.testing.assert_allclose(check, after, rtol=1e-5)  # "after" is the exact score of what it returned
 
 
+class _ToyPart(NamedTuple):
+    x: jax.Array
+
+
+class _ToyP(NamedTuple):  # one part of one leaf, as a controller's params
+    law: _ToyPart
+
+
+def _toy(x):
+    return _ToyP(_ToyPart(x))
+
+
 def test_select_scores_the_assembled_set_as_a_whole():
     """Two coupled 'joints': each joint's J is good only when both share a gain value.
     Per joint the best members disagree, so their assembly is bad as a whole; select
     must notice and return a set that is no worse than the start on either joint."""
-    from collections import namedtuple
-    P = namedtuple("P", ["x"])
+    P = _toy
     space = ga.Space(("x",), np.zeros((2, 1)), np.ones((2, 1)), np.array([False]))
 
     def evaluate(p):  # x: (m, 2); J_j = (x_j - target_j)^2 + 10 (x_0 - x_1)^2 + 0.01
-        x = np.asarray(p.x)
+        x = np.asarray(p.law.x)
         c = 10.0 * (x[:, 0] - x[:, 1]) ** 2
         return np.stack([(x[:, 0] - 0.2) ** 2 + c, (x[:, 1] - 0.8) ** 2 + c], 1) + 0.01
 
@@ -227,15 +238,14 @@ def test_select_scores_the_assembled_set_as_a_whole():
 
 
 def test_select_skips_infeasible_candidates_but_scores_the_start_as_it_is():
-    from collections import namedtuple
-    P = namedtuple("P", ["x"])
+    P = _toy
     space = ga.Space(("x",), np.zeros((1, 1)), np.ones((1, 1)), np.array([False]))
 
     def evaluate(p):
-        return (np.asarray(p.x) - 0.2) ** 2 + 1e-3
+        return (np.asarray(p.law.x) - 0.2) ** 2 + 1e-3
 
     st = tune.Stage("toy", space, P(np.zeros(1)), None, evaluate, None, None,
-                      feasible=lambda p: np.asarray(p.x) >= 0.22)
+                      feasible=lambda p: np.asarray(p.law.x) >= 0.22)
     genes = np.array([[[0.2]], [[0.25]], [[0.9]]])  # best J but infeasible, feasible, poor
     res = tune.GAResult(genes, evaluate(P(genes[..., 0])), np.zeros((1, 1)), genes[:1], 1, 0.0, 0.0)
     out = tune.select(st, res, top=3, hall=1, start_genes=np.array([[0.1]]))  # start infeasible
