@@ -151,3 +151,16 @@ def test_bad_logs_are_refused(tmp_path, capsys):
     np.savez(tmp_path / "x.npz", tau_cmd=np.zeros((10, 2)), tau=np.zeros((10, 2)))
     with pytest.raises(actuator_data.LogError, match=r"missing array\(s\) \['qvel'\]"):
         actuator_data.read_log(tmp_path / "x.npz", rate_hz=1000.0)
+
+
+def test_train_cli_leaves_its_defaults_to_the_library():
+    """train.train_actuator passes only what the user set; its help quotes the library's values."""
+    import inspect
+
+    from train import train_actuator
+    p = train_actuator.build_parser()
+    lib = inspect.signature(actuator_data.train).parameters
+    for opt in ("epochs", "batch", "lr", "patience"):
+        act = next(a for a in p._actions if a.dest == opt)
+        assert act.default is None, opt
+        assert f"(default: {lib[opt].default:g}," in act.help.replace("2e-3", f"{2e-3:g}"), (opt, act.help)

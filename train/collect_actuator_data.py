@@ -12,15 +12,13 @@ from __future__ import annotations
 from train import common
 
 
-RUN_S = 8.0  # length of each run [s] (train.reproduce uses these too)
-SEED = 0
 
 
 def build_parser():
     p = common.base_parser(__doc__, prog="python -m train.collect_actuator_data")
-    p.add_argument("--runs", type=int, default=64, help="excitation runs (one random reference each)")
-    p.add_argument("--seconds", type=float, default=RUN_S, help="length of each run [s]")
-    p.add_argument("--seed", type=int, default=SEED, help="seed for the references and the twin's noise")
+    p.add_argument("--runs", type=int, default=common.EXCITE_RUNS, help="excitation runs (one random reference each)")
+    p.add_argument("--seconds", type=float, default=common.EXCITE_RUN_S, help="length of each run [s]")
+    p.add_argument("--seed", type=int, default=common.EXCITE_SEED, help="seed for the references and the twin's noise")
     p.add_argument("--out", default="runs/actuator/twin_log.npz", help="where to write the log (NPZ)")
     return p
 

@@ -11,6 +11,10 @@ import sys
 # the built-in controllers in registry order (drsmc_jax.controllers.names(); tests check
 # the two agree), for --controller choices without importing drsmc_jax
 CONTROLLERS = ("pid", "ladrc", "smc", "drsmc")
+# the twin's excitation for the actuation network's logs (collect_actuator_data, reproduce)
+EXCITE_RUNS = 64  # runs, one random reference each
+EXCITE_RUN_S = 8.0  # length of each run [s]
+EXCITE_SEED = 0  # seed of the references and of the twin's noise
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):

@@ -46,7 +46,8 @@ def build_parser():
                    help="friction scales of the perturbed plants (comma list)")
     p.add_argument("--skip-tune", action="store_true", help="use the gains already under <out>/tune")
     p.add_argument("--skip-actuator", action="store_true", help="skip Fig. 3/4 (actuation network, transfer)")
-    p.add_argument("--actuator-runs", type=int, default=64, help="twin logs for the network (x 8 s)")
+    p.add_argument("--actuator-runs", type=int, default=common.EXCITE_RUNS,
+                   help=f"twin logs for the network (x {common.EXCITE_RUN_S:g} s)")
     return p
 
 
@@ -74,7 +75,7 @@ from drsmc_jax.controllers.base import combine  # noqa: E402
 from drsmc_jax.gains import load_gains  # noqa: E402
 from drsmc_jax.loop import stack_scenarios  # noqa: E402
 from drsmc_jax.twin import twin_actuator, twin_arm  # noqa: E402
-from train import collect_actuator_data, pipeline, report, train_actuator, transfer, tuning_cli  # noqa: E402
+from train import pipeline, report, train_actuator, transfer, tuning_cli  # noqa: E402
 from train.common import fail  # noqa: E402
 
 PAPER_CONFIG = cfglib.CONFIG_DIR / "paper.toml"
@@ -377,10 +378,9 @@ def actuation_net(args, cfg, out: pathlib.Path) -> pathlib.Path:
     net = d / "net.npz"
     if not (args.resume and log_path.is_file()):
         t0 = time.perf_counter()
-        log, q, div = excitation.collect(cfg, args.actuator_runs, collect_actuator_data.RUN_S,
-                                           collect_actuator_data.SEED)
+        log, q, div = excitation.collect(cfg, args.actuator_runs, common.EXCITE_RUN_S, common.EXCITE_SEED)
         actuator_data.save_log(log_path, log, q=q)
-        print(f"collected {args.actuator_runs} runs x {collect_actuator_data.RUN_S:g} s in {time.perf_counter() - t0:.1f}s "
+        print(f"collected {args.actuator_runs} runs x {common.EXCITE_RUN_S:g} s in {time.perf_counter() - t0:.1f}s "
               f"({int(div.sum())} runs diverged); wrote {log_path}", flush=True)
     if not (args.resume and net.is_file()):
         train_actuator.fit(actuator_data.read_log(log_path), str(log_path), net,

@@ -23,11 +23,13 @@ def build_parser():
     p.add_argument("--rate", type=float, default=None, help="sample rate [Hz] if the log does not say")
     p.add_argument("--expect-rate", type=float, default=1000.0, help="the controller's rate the log must match")
     p.add_argument("--out", default="runs/actuator/net.npz", help="where to write the trained network (NPZ)")
-    p.add_argument("--epochs", type=int, default=30, help="most training epochs (early stopping may end sooner)")
-    p.add_argument("--batch", type=int, default=1024, help="minibatch size")
-    p.add_argument("--lr", type=float, default=2e-3, help="adam learning rate")
-    p.add_argument("--patience", type=int, default=5,
-                   help="early stopping: epochs without a better validation loss")
+    # unset: drsmc_jax.actuator_data.train's keyword defaults, the one source of them
+    p.add_argument("--epochs", type=int, default=None,
+                   help="most training epochs, early stopping may end sooner (default: 30, actuator_data.train's)")
+    p.add_argument("--batch", type=int, default=None, help="minibatch size (default: 1024, actuator_data.train's)")
+    p.add_argument("--lr", type=float, default=None, help="adam learning rate (default: 2e-3, actuator_data.train's)")
+    p.add_argument("--patience", type=int, default=None,
+                   help="early stopping: epochs without a better validation loss (default: 5, actuator_data.train's)")
     p.add_argument("--steps-per-epoch", type=int, default=None,
                    help="minibatches per epoch (default: training windows // --batch, about one pass)")
     p.add_argument("--seed", type=int, default=0,
@@ -85,9 +87,9 @@ def main(argv=None):
         log = actuator_data.read_log(args.data, rate_hz=args.rate, expect_rate=args.expect_rate)
     except actuator_data.LogError as exc:
         fail(str(exc))
-    return fit(log, str(args.data), args.out, plot=args.plot, seed=args.seed, progress=not args.no_progress,
-               epochs=args.epochs, batch=args.batch, lr=args.lr, patience=args.patience,
-               steps_per_epoch=args.steps_per_epoch)
+    given = {k: getattr(args, k) for k in ("epochs", "batch", "lr", "patience", "steps_per_epoch")
+             if getattr(args, k) is not None}
+    return fit(log, str(args.data), args.out, plot=args.plot, seed=args.seed, progress=not args.no_progress, **given)
 
 
 if __name__ == "__main__":
