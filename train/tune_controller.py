@@ -29,11 +29,7 @@ from train import tuning_cli  # noqa: E402
 
 
 def main(argv=None, stop_after=None):
-    args = build_parser(controllers.names()).parse_args(argv)
-    cfg, arm, settings, sharding = tuning_cli.setup(args)
-    return tuning_cli.tune_command("controller", cfg, arm, settings, sharding, args.controller, out=args.out,
-                                   base_file=args.base, resume=args.resume, progress=not args.no_progress,
-                                   stop_after=stop_after)
+    return tuning_cli.main_for("controller", build_parser(controllers.names()).parse_args(argv), stop_after)
 
 
 if __name__ == "__main__":

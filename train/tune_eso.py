@@ -26,11 +26,7 @@ from train import tuning_cli  # noqa: E402
 
 
 def main(argv=None, stop_after=None):
-    args = build_parser().parse_args(argv)
-    cfg, arm, settings, sharding = tuning_cli.setup(args)
-    return tuning_cli.tune_command("eso", cfg, arm, settings, sharding, args.controller, out=args.out,
-                                   base_file=args.base, resume=args.resume, progress=not args.no_progress,
-                                   stop_after=stop_after)
+    return tuning_cli.main_for("eso", build_parser().parse_args(argv), stop_after)
 
 
 if __name__ == "__main__":

@@ -128,6 +128,13 @@ def run_stage(cfg, arm, settings, stage: tune.Stage, controller: str, tag: str, 
     return write_result(out, tag, controller, label, arm, cfg, settings, stage, r, extra_meta)
 
 
+def main_for(kind: str, args, stop_after=None) -> dict:
+    """The whole of train.tune_eso's and train.tune_controller's main, on parsed args."""
+    cfg, arm, settings, sharding = setup(args)
+    return tune_command(kind, cfg, arm, settings, sharding, args.controller, out=args.out, base_file=args.base,
+                        resume=args.resume, progress=not args.no_progress, stop_after=stop_after)
+
+
 def tune_command(kind: str, cfg, arm, settings, sharding, controller: str, *, out, base_file=None,
                  resume: bool = False, progress: bool = True, stop_after=None) -> dict:
     """train.tune_eso (kind "eso": the ESO under J) or train.tune_controller (kind
