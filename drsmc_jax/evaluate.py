@@ -106,7 +106,6 @@ def _inf_legend(m: dict, keys) -> list:
     return ["  (" + "; ".join(out) + ")"] if out else []
 
 
-
 TABLE1 = (("rise_time", "t_r [s]"), ("settling_time", "t_s [s]"), ("overshoot", "overshoot [%]"),
           ("ess", "e_ss [deg]"))
 TABLE2 = (("M_p", "M_p [deg]"), ("M_pp", "M_p-p [deg]"), ("M_a", "M_a [deg]"))

@@ -157,8 +157,8 @@ class Evaluator:
         q0 = cfglib.q0_from_config(cfg, arm)
         for c in cases:
             s = cfglib.scenario_spec(cfg, c.get("scenario", scenario_name))
-            if "dist_freq" in c:  # Fig. 14: windows of one reference period, whatever the disturbance's
-                s = s.replace(dist_freq=c["dist_freq"], metric_cycle_s=1.0 / float(np.max(s.freq)))
+            if "dist_freq" in c:
+                s = fig14_spec(s, c["dist_freq"])
             if c.get("no_dist"):  # Fig. 14's baseline: the same case without the disturbance
                 s = s.replace(dist_tq_frac=0.0, dist_const=0.0)
             scs.append(s.build(arm, q0, jax.random.PRNGKey(c["noise"])))
@@ -221,6 +221,12 @@ def best_share(rows, keys, names) -> dict:
     return out
 
 
+
+
+def fig14_spec(spec, dist_freq: float):
+    """Fig. 14's case of a scenario: the disturbance at `dist_freq`, and metric windows of
+    one reference period whatever the disturbance's."""
+    return spec.replace(dist_freq=dist_freq, metric_cycle_s=1.0 / float(np.max(spec.freq)))
 
 
 def fig14_block(cases, tr, per, conv: str, dt: float, t1: float, cycle_s: float) -> dict:
@@ -355,7 +361,7 @@ def experiments(args, cfg, arm, gains: dict, out: pathlib.Path) -> dict:
                 res["tuning_seeds"][conv].setdefault(scen, {})[where] = {
                     n: {k: spread([r["metrics"][k] for r in seed_rows if r["ctrl"] == n]) for k in keys} for n in NAMES}
             if scen == "disturbance":
-                cycle = 1.0 / float(np.max(cfglib.scenario_spec(cfg, scen).freq))  # as Evaluator.run
+                cycle = fig14_spec(cfglib.scenario_spec(cfg, scen), 0.0).metric_cycle()
                 for conv in CONVENTIONS:
                     res["fig14"][conv][where] = fig14_block(cases, tr, per, conv, arm.dt, t1, cycle)
                 f14 = [(i, c) for i, c in enumerate(cases) if c.get("fig14")]

@@ -15,6 +15,5 @@ from drsmc_jax.tune.gradient import log_loss_grad, refine  # noqa: F401
 from drsmc_jax.tune.search import INIT_KEY, GAResult, flatten, population_sharding, run_search  # noqa: F401
 from drsmc_jax.tune.selection import GuardResult, guard, log_score, select  # noqa: F401
 from drsmc_jax.tune.settings import TrainDist, TuneSettings, sample_scenarios, settings_from_config  # noqa: F401
-from drsmc_jax.tune.space import (ESO_FIELDS, assemble, boundary_layer_gain, encode, space_for,  # noqa: F401
-                                  stage_params)
+from drsmc_jax.tune.space import assemble, boundary_layer_gain, encode, space_for, stage_params  # noqa: F401
 from drsmc_jax.tune.stages import Stage, chunked, distribute, eso_stage, law_stage  # noqa: F401

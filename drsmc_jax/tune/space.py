@@ -9,9 +9,6 @@ from drsmc_jax.config import ConfigError
 from drsmc_jax.controllers import base as cbase
 from drsmc_jax.controllers.common import Sliding
 
-ESO_FIELDS = eso_lib.ESOParams._fields
-
-
 def space_for(cfg: dict, table: str, params_type, nj: int, bounds: dict | None = None) -> ga.Space:
     """The search space of [tune.bounds.<table>] (or of `bounds`, named `table` in errors)."""
     bounds = cfg["tune"]["bounds"].get(table) if bounds is None else bounds
