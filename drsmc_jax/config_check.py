@@ -8,6 +8,7 @@ import math
 import numpy as np
 
 from drsmc_jax import signals
+from drsmc_jax.fused import LOOPS
 from drsmc_jax.plant import BACKENDS, FRICTION_MODES
 from drsmc_jax.scenario import ScenarioSpec
 
@@ -216,7 +217,7 @@ def validate(cfg: dict, ref: dict) -> None:
             v = _get(cfg, f)
             if v is not None and not ok(v):
                 raise _bad(f, v, expected)
-    for f, choices in (("tune.backend", BACKENDS), ("arm.friction", FRICTION_MODES)):
+    for f, choices in (("tune.backend", BACKENDS), ("tune.loop", LOOPS), ("arm.friction", FRICTION_MODES)):
         if _get(cfg, f) not in choices:
             raise _bad(f, _get(cfg, f), f"one of {list(choices)}")
     dt = float(cfg["arm"]["dt"])

@@ -65,11 +65,13 @@ def _make_step(arm, controller, sensor, actuator, q_bound, dq_bound, mjx_model):
         return (ps0, controller.init(params, q0), sens.init(q0, scenario.key),
                 act.init(arm.nj, q0.dtype), jnp.asarray(False))
 
-    def step(params, scenario, carry, k):
+    def step(params, scenario, carry, k, noise=None):
+        """One control period; `noise`, when given, is the sensor noise drawn ahead
+        (sens.draw at step k), else the sensor draws it."""
         ps, cs, ss, as_, div = carry
         q0 = scenario.q0
         t = k * dt
-        q_meas, ss = sens.read(ss, ps.qpos, k)
+        q_meas, ss = sens.read(ss, ps.qpos, k) if noise is None else sens.read_with(ss, ps.qpos, noise)
         q_ref = reference_value(scenario.ref, t)
         dq_ref, ddq_ref = reference_derivatives(scenario.ref, t)
         tau_cmd, cs, aux = controller.update(params, cs, Obs(t, k, q_meas, q_ref, dq_ref, ddq_ref,
@@ -87,7 +89,7 @@ def _make_step(arm, controller, sensor, actuator, q_bound, dq_bound, mjx_model):
                    dq_law=aux.get("dref", dq_ref), tau_cmd=tau_cmd, tau=tau, dist=dist, aux=aux)
         return (new, cs, ss, as_, div), rec
 
-    return init, step
+    return init, step, sens
 
 
 def make_rollout(arm: Arm, controller: Controller, horizon: int, *,
@@ -107,7 +109,7 @@ def make_rollout(arm: Arm, controller: Controller, horizon: int, *,
     unknown = set(record) - set(ALL_FIELDS)
     if unknown:
         raise ValueError(f"unknown record field(s) {sorted(unknown)}; choose from {ALL_FIELDS}")
-    init, step = _make_step(arm, controller, sensor, actuator, q_bound, dq_bound, mjx_model)
+    init, step, _ = _make_step(arm, controller, sensor, actuator, q_bound, dq_bound, mjx_model)
 
     def run(params, scenario: Scenario):
         carry0 = init(params, scenario)

@@ -24,6 +24,10 @@ class Sensor(NamedTuple):
     name: str
     init: Callable  # (q0, key) -> state
     read: Callable  # (state, q_true, step) -> (q_meas, state)
+    # The same read split in two, for loops that draw the noise ahead (the fused loop):
+    # draw(key, step, like) -> noise; read_with(state, q_true, noise) -> (q_meas, state).
+    draw: Callable | None = None
+    read_with: Callable | None = None
 
 
 class SensorState(NamedTuple):
@@ -35,16 +39,25 @@ def sensor_init(q0, delay_steps: int, key) -> SensorState:
     return SensorState(buffer=jnp.broadcast_to(q0, (delay_steps,) + q0.shape), key=key)
 
 
-def sensor_read(state: SensorState, q_true, noise_std, step) -> tuple[jax.Array, SensorState]:
-    """Measured angle: q_true delayed by `delay_steps` control steps, plus white
-    Gaussian noise of std `noise_std` [rad], drawn from fold_in(key, step)."""
+def sensor_noise(key, step, noise_std, like) -> jax.Array:
+    """The white Gaussian noise of std `noise_std` [rad] added at `step`: fold_in(key, step)."""
+    return noise_std * jax.random.normal(jax.random.fold_in(key, step), like.shape, like.dtype)
+
+
+def sensor_read_with(state: SensorState, q_true, noise) -> tuple[jax.Array, SensorState]:
+    """q_true delayed by `delay_steps` control steps, plus `noise`."""
     if state.buffer.shape[0] == 0:
         q_del, buf = q_true, state.buffer
     else:
         q_del = state.buffer[0]
         buf = jnp.concatenate([state.buffer[1:], q_true[None]], axis=0)
-    noise = noise_std * jax.random.normal(jax.random.fold_in(state.key, step), q_true.shape, q_true.dtype)
     return q_del + noise, SensorState(buf, state.key)
+
+
+def sensor_read(state: SensorState, q_true, noise_std, step) -> tuple[jax.Array, SensorState]:
+    """Measured angle: q_true delayed by `delay_steps` control steps, plus white
+    Gaussian noise of std `noise_std` [rad], drawn from fold_in(key, step)."""
+    return sensor_read_with(state, q_true, sensor_noise(state.key, step, noise_std, q_true))
 
 
 def encoder(cfg: SensorConfig) -> Sensor:
@@ -58,4 +71,7 @@ def encoder(cfg: SensorConfig) -> Sensor:
     def read(state, q_true, step):
         return sensor_read(state, q_true, noise_rad, step)
 
-    return Sensor("encoder", init, read)
+    def draw(key, step, like):
+        return sensor_noise(key, step, noise_rad, like)
+
+    return Sensor("encoder", init, read, draw, sensor_read_with)

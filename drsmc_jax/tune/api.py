@@ -25,7 +25,7 @@ from drsmc_jax.tune.stages import Stage, eso_stage, law_stage
 HAS_ESO = ("ladrc", "drsmc")
 
 # settings that change how a run is computed or reported, not what the search finds
-NOT_RESULT = ("tune.checkpoint_every", "tune.eval_chunk", "tune.unroll", "tune.refine_steps", "tune.refine_lr",
+NOT_RESULT = ("tune.checkpoint_every", "tune.eval_chunk", "tune.unroll", "tune.loop", "tune.refine_steps", "tune.refine_lr",
               "tune.refine_scenarios", "tune.refine_td_eps", "tune.refine_phi_min")
 
 

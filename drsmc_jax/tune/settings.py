@@ -7,7 +7,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from drsmc_jax import ga, objectives, optim, signals
+from drsmc_jax import fused, ga, objectives, optim, signals
 from drsmc_jax.config import ConfigError
 from drsmc_jax.loop import Scenario
 
@@ -61,6 +61,7 @@ class TuneSettings:
     eso_w: objectives.ESOWeights
     law_w: objectives.LawWeights
     unroll: int  # lax.scan unroll of the rollouts (steps per loop iteration)
+    loop: str  # law-stage rollouts: "scan" (vmapped lax.scan), "fused" (drsmc_jax/fused.py) or "auto"
     bl_gain_max: float  # bound of dt (k + xi / phi) for sliding-mode candidates (0: none)
     eso_dist_bw_min: tuple  # ((controller, floor of the observer's beta3 / beta2 [rad/s]), ...)
     optimizer: str  # population optimiser: "ga" (the paper's) or "cma" (CMA-ES, drsmc_jax.optim)
@@ -96,7 +97,7 @@ def settings_from_config(cfg: dict) -> TuneSettings:
             eso_w=objectives.ESOWeights(**{k: float(v) for k, v in t["eso_weights"].items()}),
             law_w=objectives.LawWeights(**{k: (str(v) if k == "errors" else float(v))
                                            for k, v in t["law_weights"].items()}),
-            unroll=int(t["unroll"]), bl_gain_max=float(t["bl_gain_max"]),
+            unroll=int(t["unroll"]), loop=str(t["loop"]), bl_gain_max=float(t["bl_gain_max"]),
             eso_dist_bw_min=tuple((str(k), float(v)) for k, v in t["eso_dist_bw_min"].items()),
             optimizer=str(t["optimizer"]), cma_std=float(t["cma_std"]))
         objectives.check_errors(s.law_w)
@@ -109,6 +110,8 @@ def settings_from_config(cfg: dict) -> TuneSettings:
                           f"got {s.optimizer!r}")
     if not 0 < s.cma_std <= 1:
         raise ConfigError(f"config field 'tune.cma_std' must be in (0, 1] (gene units), got {s.cma_std}")
+    if s.loop not in fused.LOOPS:
+        raise ConfigError(f"config field 'tune.loop' must be one of {list(fused.LOOPS)}, got {s.loop!r}")
     if s.bl_gain_max < 0:
         raise ConfigError(f"config field 'tune.bl_gain_max' must be >= 0, got {s.bl_gain_max}")
     for k, v in s.eso_dist_bw_min:

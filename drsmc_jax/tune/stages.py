@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from drsmc_jax import controllers, eso as eso_lib, ga, objectives
+from drsmc_jax import controllers, eso as eso_lib, fused, ga, objectives
 from drsmc_jax.config import ConfigError, default_gains, q0_from_config, sensor_from_config
 from drsmc_jax.controllers import base as cbase
 from drsmc_jax.linalg import spd_solve
@@ -185,9 +185,13 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     q0 = q0_from_config(cfg, arm)
     sensor = sensor_from_config(cfg)
     red = objectives.law_reducer(arm.dt, horizon, settings.law_w, u_scale=np.asarray(arm.rated_torque))
-    run = make_rollout(arm, ctrl, horizon, sensor=sensor, reducer=red, actuator=actuator, unroll=settings.unroll)
-    # many candidates x scenarios: vmap over scenarios inside, candidates outside
-    batched = jax.vmap(jax.vmap(run, in_axes=(None, 0)), in_axes=(0, None))
+    if fused.chosen(settings.loop, arm, actuator):  # one kernel per batch on a GPU (drsmc_jax/fused.py)
+        batched = fused.crossed(fused.make_batched(arm, ctrl, horizon, sensor=sensor, reducer=red,
+                                                   actuator=actuator))
+    else:
+        run = make_rollout(arm, ctrl, horizon, sensor=sensor, reducer=red, actuator=actuator, unroll=settings.unroll)
+        # many candidates x scenarios: vmap over scenarios inside, candidates outside
+        batched = jax.vmap(jax.vmap(run, in_axes=(None, 0)), in_axes=(0, None))
 
     def score(params, sc):
         (J, _), div = batched(params, sc)  # (P, S, nj), (P, S)

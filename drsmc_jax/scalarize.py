@@ -1,0 +1,319 @@
+"""Straight-line code from a traced function: the closed loop's one source, rewritten
+per element for a batch.
+
+`evaluate` runs a jaxpr (one rollout's step, traced at its own (nj,) shapes) on
+values whose every array element is a separate vector over the batch (a (B,)
+array) or a known constant. Slices, stacks, reshapes and broadcasts then cost
+nothing (they only move elements in a numpy object array), joint-coupling code
+(the mass matrix, the Cholesky solve) becomes scalar arithmetic, and constants
+fold at trace time. What is left is elementwise work on (B,) vectors: a whole
+control step fuses into one XLA loop body on the CPU, and it lowers inside one
+Pallas (Triton) kernel on the GPU, which cannot slice or gather inside a value.
+
+The primitives of the controllers, the sensor's delay line, the references, the
+fused serial-chain plant step and the reducers are covered; anything else
+(random bits, gathers with traced indices, MJX's tree scans) raises
+NotImplementedError naming the primitive, and the caller falls back to the
+vmapped `lax.scan`.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.extend import core as jcore
+
+_lax = jax.lax
+
+_ELEMENTWISE = {
+    "abs", "acos", "acosh", "add", "and", "asin", "asinh", "atan", "atan2", "atanh", "cbrt", "ceil",
+    "clamp", "convert_element_type", "cos", "cosh", "div", "eq", "exp", "exp2", "expm1", "floor", "ge",
+    "gt", "integer_pow", "is_finite", "le", "log", "log1p", "logistic", "lt", "max", "min", "mul", "ne",
+    "neg", "nextafter", "not", "or", "pow", "rem", "round", "rsqrt", "select_n", "shift_left",
+    "shift_right_arithmetic", "shift_right_logical", "sign", "sin", "sinh", "sqrt", "square", "sub",
+    "tan", "tanh", "xor", "copy", "copy_p", "erf", "erf_inv", "reduce_precision",
+}
+_REDUCE = {"reduce_sum": "add", "reduce_max": "max", "reduce_min": "min", "reduce_and": "and",
+           "reduce_or": "or", "reduce_prod": "mul"}
+_CALLS = {"pjit", "jit", "closed_call", "core_call", "remat", "checkpoint", "custom_jvp_call",
+          "custom_vjp_call", "custom_vjp_call_jaxpr"}
+
+
+def is_const(x) -> bool:
+    """A value known at trace time (a numpy scalar), not a traced vector."""
+    return isinstance(x, (np.generic, int, float, bool))
+
+
+def constant(value, dtype):
+    return np.asarray(value, dtype=dtype)[()]
+
+
+def elements(x, dtype=None) -> np.ndarray:
+    """An object array of `x`'s elements as numpy constants (x concrete)."""
+    a = np.asarray(x, dtype=dtype)
+    out = np.empty(a.shape, object)
+    for idx in np.ndindex(a.shape):
+        out[idx] = a[idx]
+    return out
+
+
+def pack(vals, shape) -> np.ndarray:
+    """An object array of `shape` holding `vals` (flat, row-major) as they are."""
+    out = np.empty(len(vals), object)
+    for i, v in enumerate(vals):
+        out[i] = v
+    return out.reshape(shape)
+
+
+def split_batch(x) -> np.ndarray:
+    """(B, *s) array -> object array of shape s holding the (B,) vectors x[:, idx]."""
+    s = x.shape[1:]
+    out = np.empty(s, object)
+    flat = x.reshape(x.shape[0], -1)
+    for i, idx in enumerate(np.ndindex(s)):
+        out[idx] = flat[:, i]
+    return out
+
+
+def _bind_elementwise(prim, avals_in, aval_out, elems, params):
+    """One element of an elementwise primitive; constants fold, vectors broadcast."""
+    name = prim.name
+    if name in ("copy", "copy_p"):
+        return elems[0]
+    if name == "select_n" and is_const(elems[0]):
+        return elems[1 + int(elems[0])]
+    if name == "select_n" and len(elems) > 3:  # as two-way selects (Triton lowers only those)
+        pa, ca = avals_in[0], avals_in[1]
+        ba = jax.core.ShapedArray((), np.bool_)
+        out = elems[-1]
+        for i in range(len(elems) - 3, -1, -1):
+            hit = _bind_elementwise(_lax.eq_p, [pa, pa], ba, (elems[0], constant(i, pa.dtype)), {})
+            out = _bind_elementwise(prim, [ba, ca, ca], aval_out, (hit, out, elems[1 + i]), {})
+        return out
+    if all(is_const(e) for e in elems):
+        with jax.ensure_compile_time_eval():  # fold now, also inside a trace
+            out = prim.bind(*(jnp.asarray(e, a.dtype) for e, a in zip(elems, avals_in)), **params)
+            return constant(out, aval_out.dtype)
+    # identities that hold for every value (no 0 * x: x may be inf or nan)
+    if name == "add":
+        a, b = elems
+        if is_const(a) and a == 0:
+            return b
+        if is_const(b) and b == 0:
+            return a
+    elif name == "sub" and is_const(elems[1]) and elems[1] == 0:
+        return elems[0]
+    elif name == "mul":
+        a, b = elems
+        if is_const(a) and a == 1:
+            return b
+        if is_const(b) and b == 1:
+            return a
+    elif name == "div" and is_const(elems[1]) and elems[1] == 1:
+        return elems[0]
+    shape = np.broadcast_shapes(*(np.shape(e) for e in elems))
+    args = []
+    for e, a in zip(elems, avals_in):
+        if is_const(e) or np.shape(e) != shape:
+            e = jnp.broadcast_to(jnp.asarray(e, a.dtype), shape)
+        args.append(e)
+    return prim.bind(*args, **params)
+
+
+def _map(fn, *arrs):
+    out = np.empty(arrs[0].shape, object)
+    for idx in np.ndindex(arrs[0].shape):
+        out[idx] = fn(*(a[idx] for a in arrs))
+    return out
+
+
+def _literal(v) -> np.ndarray:
+    return elements(v.val, v.aval.dtype)
+
+
+def evaluate(jaxpr, consts, args) -> list:
+    """Run `jaxpr` (a core.Jaxpr) with object-array inputs `args`; returns object arrays."""
+    env = {}
+
+    def read(v):
+        return _literal(v) if isinstance(v, jcore.Literal) else env[v]
+
+    for v, c in zip(jaxpr.constvars, consts):
+        env[v] = c if isinstance(c, np.ndarray) and c.dtype == object else elements(c, v.aval.dtype)
+    for v, a in zip(jaxpr.invars, args):
+        if np.shape(a) != tuple(v.aval.shape):
+            raise ValueError(f"scalarize: input of shape {np.shape(a)} for a {v.aval.shape} variable")
+        env[v] = a
+    for eqn in jaxpr.eqns:
+        ins = [read(v) for v in eqn.invars]
+        outs = _eqn(eqn, ins)
+        for v, o in zip(eqn.outvars, outs):
+            if not isinstance(v, jcore.DropVar):
+                env[v] = o
+    return [read(v) for v in jaxpr.outvars]
+
+
+def _sub_jaxpr(eqn):
+    p = eqn.params
+    for key in ("jaxpr", "call_jaxpr", "fun_jaxpr"):
+        if key in p:
+            j = p[key]
+            return (j.jaxpr, j.consts) if hasattr(j, "consts") else (j, ())
+    raise NotImplementedError(f"scalarize: call primitive {eqn.primitive.name} without a jaxpr")
+
+
+def _eqn(eqn, ins) -> list:
+    prim, p = eqn.primitive, eqn.params
+    name = prim.name
+    avals_in = [v.aval for v in eqn.invars]
+    if name in _ELEMENTWISE:
+        aval_out = eqn.outvars[0].aval
+        shape = tuple(aval_out.shape)
+        ins = [np.broadcast_to(x, shape) for x in ins]
+        return [_map(lambda *e: _bind_elementwise(prim, avals_in, aval_out, e, p), *ins)]
+    if name in _CALLS:
+        jaxpr, consts = _sub_jaxpr(eqn)
+        if name == "custom_vjp_call":
+            ins = ins[:len(jaxpr.invars)] if len(ins) > len(jaxpr.invars) else ins
+        return evaluate(jaxpr, consts, ins)
+    if name in _REDUCE:
+        x, = ins
+        axes = tuple(p["axes"])
+        op = getattr(_lax, _REDUCE[name] + "_p")
+        el_aval = jax.core.ShapedArray((), avals_in[0].dtype)
+        moved = np.moveaxis(x, axes, tuple(range(-len(axes), 0)))
+        keep = moved.shape[:moved.ndim - len(axes)]
+        flat = moved.reshape(keep + (-1,))
+        out = np.empty(keep, object)
+        for idx in np.ndindex(keep):
+            acc = flat[idx + (0,)]
+            for e in flat[idx][1:]:
+                acc = _bind_elementwise(op, [el_aval, el_aval], el_aval, (acc, e), {})
+            out[idx] = acc
+        return [out]
+    if name == "broadcast_in_dim":
+        x, = ins[:1]
+        shape, dims = tuple(p["shape"]), tuple(p["broadcast_dimensions"])
+        expanded = [1] * len(shape)
+        for d, n in zip(dims, x.shape):
+            expanded[d] = n
+        return [np.broadcast_to(x.reshape(expanded), shape).copy()]
+    if name == "reshape":
+        return [ins[0].reshape(tuple(p["new_sizes"]))]
+    if name == "squeeze":
+        return [np.squeeze(ins[0], axis=tuple(p["dimensions"]))]
+    if name == "expand_dims":
+        return [np.expand_dims(ins[0], tuple(p["dimensions"]))]
+    if name == "transpose":
+        return [np.transpose(ins[0], tuple(p["permutation"]))]
+    if name == "slice":
+        strides = p["strides"] or (1,) * len(p["start_indices"])
+        idx = tuple(slice(a, b, s) for a, b, s in zip(p["start_indices"], p["limit_indices"], strides))
+        return [ins[0][idx].copy()]
+    if name == "concatenate":
+        return [np.concatenate(ins, axis=p["dimension"])]
+    if name == "stack":
+        return [np.stack(ins, axis=p["axis"])]
+    if name == "split":
+        cuts = np.cumsum(p["sizes"])[:-1]
+        return list(np.split(ins[0], cuts, axis=p["axis"]))
+    if name == "iota":
+        a = np.broadcast_to(
+            np.arange(p["shape"][p["dimension"]]).reshape(
+                [-1 if i == p["dimension"] else 1 for i in range(len(p["shape"]))]), p["shape"])
+        return [elements(a, p["dtype"])]
+    if name in ("dynamic_slice", "dynamic_update_slice"):
+        starts = ins[1:] if name == "dynamic_slice" else ins[2:]
+        if not all(s.ndim == 0 and is_const(s[()]) for s in starts):
+            raise NotImplementedError(f"scalarize: {name} with a traced index")
+        x = ins[0]
+        st = [min(max(int(s[()]), 0), n - (p["slice_sizes"][i] if name == "dynamic_slice" else ins[1].shape[i]))
+              for i, (s, n) in enumerate(zip(starts, x.shape))]
+        if name == "dynamic_slice":
+            return [x[tuple(slice(a, a + n) for a, n in zip(st, p["slice_sizes"]))].copy()]
+        out = x.copy()
+        out[tuple(slice(a, a + n) for a, n in zip(st, ins[1].shape))] = ins[1]
+        return [out]
+    if name == "dot_general":
+        (lc, rc), (lb, rb) = p["dimension_numbers"]
+        if lb or rb:
+            raise NotImplementedError("scalarize: batched dot_general")
+        a, b = ins
+        out_aval = eqn.outvars[0].aval
+        el = jax.core.ShapedArray((), out_aval.dtype)
+        mul = lambda x, y: _bind_elementwise(_lax.mul_p, [el, el], el, (x, y), {})
+        add = lambda x, y: _bind_elementwise(_lax.add_p, [el, el], el, (x, y), {})
+        a_free = [i for i in range(a.ndim) if i not in lc]
+        b_free = [i for i in range(b.ndim) if i not in rc]
+        am = np.transpose(a, a_free + list(lc)).reshape([a.shape[i] for i in a_free] + [-1])
+        bm = np.transpose(b, b_free + list(rc)).reshape([b.shape[i] for i in b_free] + [-1])
+        out = np.empty(tuple(out_aval.shape), object)
+        fa, fb = am.shape[:-1], bm.shape[:-1]
+        for ia in np.ndindex(fa):
+            for ib in np.ndindex(fb):
+                acc = None
+                for x, y in zip(am[ia], bm[ib]):
+                    t = mul(x, y)
+                    acc = t if acc is None else add(acc, t)
+                out[ia + ib] = acc
+        return [out]
+    if name in ("argmax", "argmin"):  # jnp.select's first true condition, among others
+        x, = ins
+        axis, = p["axes"]
+        xa = jax.core.ShapedArray((), avals_in[0].dtype)
+        ia = jax.core.ShapedArray((), p["index_dtype"])
+        ba = jax.core.ShapedArray((), np.bool_)
+        cmp = _lax.gt_p if name == "argmax" else _lax.lt_p
+        moved = np.moveaxis(x, axis, -1)
+        out = np.empty(moved.shape[:-1], object)
+        for idx in np.ndindex(out.shape):
+            row = moved[idx]
+            best, arg = row[0], constant(0, p["index_dtype"])
+            for i, e in enumerate(row[1:], 1):
+                better = _bind_elementwise(cmp, [xa, xa], ba, (e, best), {})
+                best = _bind_elementwise(_lax.select_n_p, [ba, xa, xa], xa, (better, best, e), {})
+                arg = _bind_elementwise(_lax.select_n_p, [ba, ia, ia], ia,
+                                        (better, arg, constant(i, p["index_dtype"])), {})
+            out[idx] = arg
+        return [out]
+    if name == "scan":
+        return _scan(eqn, ins)
+    if name == "cond":
+        idx = ins[0]
+        if not is_const(idx[()]):
+            raise NotImplementedError("scalarize: cond on a traced predicate")
+        br = p["branches"][int(idx[()])]
+        return evaluate(br.jaxpr, br.consts, ins[1:])
+    raise NotImplementedError(f"scalarize: primitive '{name}' is not supported")
+
+
+def _scan(eqn, ins) -> list:
+    """lax.scan unrolled (short scans only: the plant's substeps)."""
+    p = eqn.params
+    n = int(p["length"])
+    if n > 16:
+        raise NotImplementedError(f"scalarize: scan of length {n} (only short scans unroll)")
+    nc, ncarry = p["num_consts"], p["num_carry"]
+    consts, carry, xs = ins[:nc], ins[nc:nc + ncarry], ins[nc + ncarry:]
+    body = p["jaxpr"]
+    ys_all = []
+    for i in range(n):
+        k = n - 1 - i if p["reverse"] else i
+        out = evaluate(body.jaxpr, body.consts, list(consts) + list(carry) + [x[k] for x in xs])
+        carry, ys = out[:ncarry], out[ncarry:]
+        ys_all.append(ys)
+    if p["reverse"]:
+        ys_all = ys_all[::-1]
+    stacked = [np.stack([y[j] for y in ys_all]) for j in range(len(eqn.outvars) - ncarry)]
+    return list(carry) + stacked
+
+
+def vectors(x: np.ndarray, batch_shape, dtype) -> list:
+    """Flat list of x's elements as arrays of `batch_shape` (constants broadcast)."""
+    out = []
+    for e in x.reshape(-1):
+        if is_const(e) or np.shape(e) != tuple(batch_shape):
+            e = jnp.broadcast_to(jnp.asarray(e, dtype), batch_shape)
+        out.append(e.astype(dtype) if e.dtype != dtype else e)
+    return out
+

@@ -1,0 +1,160 @@
+"""The fused loop (drsmc_jax/fused.py) against the vmapped MJX scan it replaces:
+float64, every controller, 2 s of the Eq. 29 disturbance case and of training
+scenarios, as an XLA loop (the CPU path) and as the Pallas kernel run in Pallas's
+interpreter; the kernel's Triton lowering without a GPU; the GA's choices; the
+refusals. The scalarizer itself is checked against jax on the primitives it rewrites."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from drsmc_jax import config as cfglib
+from drsmc_jax import controllers, fused, loop, objectives, scalarize, tune
+from drsmc_jax.loop import Reducer
+from drsmc_jax.plant import resolve_backend
+
+CONTROLLERS = ("pid", "ladrc", "smc", "drsmc")
+T = 2000
+
+
+def state_reducer(law: Reducer) -> Reducer:
+    """J_e plus the true state at the last step and the running sum of |q| (a trajectory check)."""
+    def init(nj, dtype):
+        z = jnp.zeros(nj, dtype)
+        return (law.init(nj, dtype), z, z, z)
+
+    def update(acc, rec, k):
+        return (law.update(acc[0], rec, k), rec["q"], rec["dq"], acc[3] + jnp.abs(rec["q"]))
+
+    def finalize(acc):
+        return (law.finalize(acc[0])[0],) + acc[1:]
+
+    return Reducer(init, update, finalize)
+
+
+@pytest.fixture(scope="module")
+def setup(cfg, arm):
+    arms = {b: resolve_backend(arm, b) for b in ("mjx", "fused")}
+    st = tune.settings_from_config(cfg)
+    table2, _ = cfglib.scenario_from_config(cfg, "disturbance", arm)
+    train = tune.sample_scenarios(jax.random.PRNGKey(3), 2, arm, cfglib.q0_from_config(cfg, arm), st.train, T * arm.dt)
+    sc = loop.stack_scenarios([table2] + [jax.tree_util.tree_map(lambda x: x[i], train) for i in range(2)])
+    red = state_reducer(objectives.law_reducer(arm.dt, T, st.law_w, u_scale=np.asarray(arm.rated_torque)))
+    return arms, sc, red, cfglib.sensor_from_config(cfg)
+
+
+_MJX: dict = {}
+
+
+def _batched_gains(cfg, ctrl, arm, n):
+    p = cfglib.default_gains(cfg, ctrl, arm.nj, arm)
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), p)
+
+
+def _mjx_reference(cfg, setup, name):
+    if name not in _MJX:
+        arms, sc, red, sensor = setup
+        a = arms["mjx"]
+        c = controllers.make(name, a)
+        run = jax.jit(jax.vmap(loop.make_rollout(a, c, T, sensor=sensor, reducer=red)))
+        _MJX[name] = run(_batched_gains(cfg, c, a, sc.q0.shape[0]), sc)
+    return _MJX[name]
+
+
+def _fused(cfg, setup, name, mode):
+    arms, sc, red, sensor = setup
+    a = arms["fused"]
+    c = controllers.make(name, a)
+    run = jax.jit(fused.make_batched(a, c, T, sensor=sensor, reducer=red, mode=mode))
+    return run(_batched_gains(cfg, c, a, sc.q0.shape[0]), sc)
+
+
+def _assert_same(name, got, ref):
+    (J, q, dq, qsum), div = got
+    (J0, q0, dq0, qsum0), div0 = ref
+    err = np.max(np.abs(np.asarray(q) - np.asarray(q0)))
+    assert err < 1e-8, f"{name}: fused loop and MJX scan end {err:.3g} rad apart after 2 s"
+    np.testing.assert_allclose(np.asarray(dq), np.asarray(dq0), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(qsum), np.asarray(qsum0), rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(J), np.asarray(J0), rtol=1e-8)
+    np.testing.assert_array_equal(np.asarray(div), np.asarray(div0))
+    assert not np.any(np.asarray(div0))
+    assert np.all(np.asarray(J0) > 0)
+
+
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_fused_loop_equals_mjx_scan_over_2s(cfg, setup, name):
+    _assert_same(name, _fused(cfg, setup, name, "xla"), _mjx_reference(cfg, setup, name))
+
+
+def test_pallas_kernel_in_the_interpreter_equals_mjx_scan(cfg, setup):
+    """The GPU path's own code (packing, the in-kernel loop, the noise reads), interpreted."""
+    _assert_same("drsmc", _fused(cfg, setup, "drsmc", "interpret"), _mjx_reference(cfg, setup, "drsmc"))
+
+
+@pytest.mark.parametrize("name", ("pid", "drsmc"))
+def test_kernel_lowers_to_triton_without_a_gpu(cfg, setup, name):
+    """Every primitive of the step has a Triton lowering (CI has no GPU to compile on)."""
+    arms, sc, red, sensor = setup
+    a = arms["fused"]
+    c = controllers.make(name, a)
+    run = jax.jit(fused.make_batched(a, c, 50, sensor=sensor, reducer=red, mode="pallas"))
+    low = run.trace(_batched_gains(cfg, c, a, sc.q0.shape[0]), sc).lower(lowering_platforms=("cuda",))
+    assert low.as_text().count("xla.gpu.triton") == 1  # one kernel for the whole loop
+
+
+def test_ga_makes_the_same_choices_with_the_fused_loop(arm):
+    from tests.test_tuning import TINY
+    cfg = cfglib.load_config(overrides=TINY + ["tune.generations=3"])
+    a = resolve_backend(arm, "fused")
+    res = {}
+    for lp in ("scan", "fused"):
+        s = dataclasses.replace(tune.settings_from_config(cfg), loop=lp)
+        res[lp] = tune.run_search(tune.law_stage(a, cfg, "drsmc", s), s, nj=a.nj, progress=False)
+    np.testing.assert_array_equal(res["fused"].genes, res["scan"].genes)
+    np.testing.assert_allclose(res["fused"].fitness, res["scan"].fitness, rtol=1e-9)
+
+
+def test_loop_choice_and_refusals(arm):
+    mjx_arm = resolve_backend(arm, "mjx")
+    fused_arm = resolve_backend(arm, "fused")
+    assert "plant step is 'mjx'" in fused.supported(mjx_arm)
+    with pytest.raises(ValueError, match="loop 'fused' does not apply"):
+        fused.chosen("fused", mjx_arm)
+    with pytest.raises(ValueError, match="loop must be one of"):
+        fused.chosen("kernel", fused_arm)
+    assert fused.chosen("fused", fused_arm) and not fused.chosen("scan", fused_arm)
+    assert fused.chosen("auto", fused_arm) == (jax.default_backend() == "gpu")
+    net_like = type("A", (), {"name": "mlp"})()
+    assert "actuator 'mlp'" in fused.supported(fused_arm, net_like)
+    with pytest.raises(ValueError, match="mode must be one of"):
+        fused.resolve_mode("cuda")
+    with pytest.raises(cfglib.ConfigError, match="tune.loop"):
+        cfglib.load_config(overrides=["tune.loop=kernel"])
+
+
+def test_scalarize_matches_jax_on_its_primitives(rng):
+    """Slices, stacks, reductions, select, argmax (jnp.select), dot, broadcast, a short scan:
+    the per-element rewrite of a function equals the function, batched."""
+    def f(x, y, k):
+        m = jnp.stack([x, 2 * x, x * y])  # (3, 4)
+        d = m @ jnp.arange(4.0) + jnp.sum(m[:, 1:3], axis=1)
+        sel = jnp.select([x > 0.5, y < 0.2], [x, y], -1.0)
+        c = jax.lax.scan(lambda c, _: (jnp.tanh(c) + 0.5 * c, None), x, None, length=3)[0]
+        return (jnp.clip(d, -1.0, 3.0), sel, jnp.max(jnp.abs(m), axis=0), c * k, m.T[2], jnp.argmax(m, axis=0))
+
+    B = 5
+    xs, ys = rng.normal(size=(B, 4)), rng.uniform(size=(B, 4))
+    closed = jax.make_jaxpr(f)(xs[0], ys[0], 2.0)
+    outs = scalarize.evaluate(closed.jaxpr, closed.consts,
+                              [scalarize.split_batch(jnp.asarray(xs)), scalarize.split_batch(jnp.asarray(ys)),
+                               scalarize.pack([jnp.asarray(2.0)], ())])
+    want = jax.vmap(f, in_axes=(0, 0, None))(xs, ys, 2.0)
+    for o, w in zip(outs, want):
+        got = jnp.stack(scalarize.vectors(o, (B,), w.dtype), -1).reshape(w.shape)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(w), rtol=1e-12, atol=1e-12)
+    with pytest.raises(NotImplementedError, match="primitive"):
+        bad = jax.make_jaxpr(lambda x: jnp.sort(x))(xs[0])
+        scalarize.evaluate(bad.jaxpr, bad.consts, [scalarize.split_batch(jnp.asarray(xs))])
