@@ -47,11 +47,15 @@ def resolve_mode(mode: str) -> str:
 
 
 def make_batched(arm, controller, horizon: int, *, sensor, reducer: loop.Reducer, actuator=None,
-                 q_bound: float = 2 * np.pi, dq_bound: float = 50.0, mode: str = "auto", block: int = 128,
-                 num_warps: int = 4):
+                 q_bound: float = 2 * np.pi, dq_bound: float = 50.0, mode: str = "auto", block: int | None = None,
+                 num_warps: int | None = None):
     """`run(params, scenario) -> (reducer.finalize(acc), diverged)` for a batch: every leaf
     of params and scenario has the batch on axis 0 (rollout i runs params[i] on
-    scenario[i]); equals `jax.vmap(loop.make_rollout(..., reducer=reducer))`."""
+    scenario[i]); equals `jax.vmap(loop.make_rollout(..., reducer=reducer))`.
+
+    The kernel runs one rollout per GPU thread, `block` per program (default: 32, one
+    warp, below 16384 rollouts, so a small batch still spreads over the multiprocessors;
+    else 128 on 4 warps)."""
     why = supported(arm, actuator)
     if why:
         raise ValueError(f"fused loop: {why}")
@@ -108,8 +112,9 @@ def make_batched(arm, controller, horizon: int, *, sensor, reducer: loop.Reducer
 
             vecs, _ = jax.lax.scan(scan_body, vecs0, (noise_t, ks))
         else:
+            blk = block or (32 if B < 16384 else 128)
             vecs = _pallas_loop(fixed_leaves, carry_leaves, noise_t, horizon, arm.nj, one_step,
-                                block, num_warps, interpret=(mode == "interpret"))
+                                blk, num_warps or max(1, blk // 32), interpret=(mode == "interpret"))
         leaves, i = [], 0
         for s, n, d in zip(shapes, sizes, dtypes):
             leaves.append((jnp.stack(vecs[i:i + n], -1) if n else jnp.zeros((B, 0), d)).reshape((B,) + s))

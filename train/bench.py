@@ -41,6 +41,9 @@ def build_parser():
     p.add_argument("--backends", default="mjx,fused",
                    help="comma list of plant steps measured side by side (mjx, fused; 'fused' is skipped where "
                    "the model is outside it)")
+    p.add_argument("--loops", default="scan,fused",
+                   help="comma list of closed loops measured side by side on the fused plant step: scan (vmapped "
+                   "lax.scan), fused (drsmc_jax/fused.py; one Pallas kernel on a GPU); MJX rows use scan")
     p.add_argument("--grad", action="store_true",
                    help="time forward vs jax.value_and_grad of the smooth law loss at each --batches, --horizon")
     return p
@@ -64,7 +67,7 @@ import numpy as np  # noqa: E402
 from mujoco import rollout as mj_rollout  # noqa: E402
 
 from drsmc_jax import config as cfglib  # noqa: E402
-from drsmc_jax import controllers, io_util, signals  # noqa: E402
+from drsmc_jax import controllers, fused, io_util, objectives, signals, tune  # noqa: E402
 from drsmc_jax.loop import Scenario, make_rollout  # noqa: E402
 from drsmc_jax.plant import resolve_backend  # noqa: E402
 
@@ -152,9 +155,16 @@ BENCH_REFS = ((10.0, 25.0), (0.25, 1.5), ("square", "sine", "triangle", "smooth_
 
 
 def bench_closed_loop(arm, ctrl, params, q0, batch: int, horizon: int, sensor, repeats: int = 3, actuator=None,
-                      unroll: int = 1, detail: dict | None = None):
-    run = make_rollout(arm, ctrl, horizon, sensor=sensor, record=("q",), actuator=actuator, unroll=unroll)
-    f = jax.jit(jax.vmap(run, in_axes=(None, 0)))
+                      unroll: int = 1, detail: dict | None = None, loop: str = "scan", law_w=None):
+    """Steps/s of `batch` rollouts reducing J_e (the GA's work): loop "scan" is the vmapped
+    lax.scan, "fused" the fused loop (drsmc_jax/fused.py: one kernel on a GPU)."""
+    red = objectives.law_reducer(arm.dt, horizon, law_w, u_scale=np.asarray(arm.rated_torque))
+    if loop == "fused":
+        run = fused.make_batched(arm, ctrl, horizon, sensor=sensor, reducer=red, actuator=actuator)
+        f = jax.jit(lambda p, s: run(jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), p), s))
+    else:
+        run = make_rollout(arm, ctrl, horizon, sensor=sensor, reducer=red, actuator=actuator, unroll=unroll)
+        f = jax.jit(jax.vmap(run, in_axes=(None, 0)))
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
     refs = signals.random_references(jax.random.PRNGKey(1), batch, arm.nj, *BENCH_REFS)
     refs = refs._replace(offset=refs.offset + q0)
@@ -170,7 +180,9 @@ def bench_closed_loop(arm, ctrl, params, q0, batch: int, horizon: int, sensor, r
         t0 = time.perf_counter()
         out = jax.block_until_ready(compiled(params, sc))
         times.append(time.perf_counter() - t0)
-    n_div = int(np.sum(np.asarray(out.diverged)))
+    n_div = int(np.sum(np.asarray(out[1])))
+    if detail is not None:
+        detail["mean_J"] = float(np.mean(np.asarray(out[0][0])))
     if detail is not None:
         try:
             k, ops = loop_kernels(compiled.as_text(), horizon)
@@ -199,11 +211,12 @@ def bench_mujoco_c(arm, nthread: int, batch: int, nstep: int, q0) -> float:
     return batch * nstep * arm.n_substeps / (time.perf_counter() - t0) / arm.n_substeps
 
 
-def bench_ga(arm, cfg, name: str, repeats: int = 3, unroll: int | None = None) -> dict:
+def bench_ga(arm, cfg, name: str, repeats: int = 3, unroll: int | None = None, loop: str = "scan") -> dict:
     """Seconds per GA generation (fitness of the whole population plus the GA step) of
-    the ESO and law stages at the config's budget, after compilation."""
-    from drsmc_jax import optim, tune
-    settings = tune.settings_from_config(cfg)
+    the ESO and law stages at the config's budget, after compilation; `loop` is the law
+    stage's ([tune] loop: scan or fused)."""
+    from drsmc_jax import optim
+    settings = dataclasses.replace(tune.settings_from_config(cfg), loop=loop)
     if unroll is not None:
         settings = dataclasses.replace(settings, unroll=unroll)
     stages = []
@@ -309,7 +322,7 @@ def main(argv=None):
     results["mujoco_c"] = {"single_thread": c1, "all_cores": call, "threads": ncores}
     print(f"MuJoCo C plant-only (mujoco.rollout): 1 thread {c1:,.0f} steps/s; {ncores} threads {call:,.0f} steps/s")
     if not args.skip_loop:
-        print(f"{'controller':<10}{'backend':>8}{'batch':>8}{'unroll':>7}{'steps/s':>16}{'vs C 1-thread':>15}{'vs C all':>10}"
+        print(f"{'controller':<10}{'backend':>8}{'loop':>7}{'batch':>8}{'unroll':>7}{'steps/s':>16}{'vs C 1-thread':>15}{'vs C all':>10}"
               f"{'compile [s]':>13}{'diverged':>10}{'us/step':>9}{'kernels/step':>14}{'temp [MiB]':>12}")
     acts = {}
     for a in args.actuator.split(","):
@@ -326,40 +339,53 @@ def main(argv=None):
             acts[a] = an.mlp_actuator(net, arm.rated_torque)
         else:
             raise SystemExit(f"error: unknown actuator {a!r} (ideal, mlp)")
+    law_w = tune.settings_from_config(cfg).law_w
+    loops = args.loops.split(",")
+    for lp in loops:
+        if lp not in ("scan", "fused"):
+            raise SystemExit(f"error: unknown loop {lp!r} (scan, fused)")
     for name, (be, arm_b) in ((n, x) for n in ([] if args.skip_loop else names) for x in arms.items()):
         ctrl = controllers.make(name, arm_b)
         params = cfglib.default_gains(cfg, ctrl, arm_b.nj, arm_b)
         for aname, act in acts.items():
             label = name if aname == "ideal" else f"{name}+{aname}"
-            for b in batches:
-                for u in unrolls:
-                    det: dict = {}
-                    sps, comp, ndiv = bench_closed_loop(arm_b, ctrl, params, q0, b, args.horizon, sensor,
-                                                        actuator=act, unroll=u, detail=det)
-                    results["closed_loop"].append({"controller": name, "backend": be, "actuator": aname, "batch": b,
-                                                   "unroll": u, "steps_per_s": sps, "compile_s": comp,
-                                                   "diverged": ndiv, **det})
-                    k = det.get("kernels_per_step")
-                    print(f"{label:<10}{be:>8}{b:>8}{u:>7}{sps:>16,.0f}{sps / c1:>14.2f}x{sps / call:>9.2f}x{comp:>13.1f}"
-                          f"{ndiv:>10}{b / sps * 1e6:>9.1f}{'' if k is None else f'{k:.0f}':>14}"
-                          f"{_mb(det.get('temp_bytes')):>12.1f}", flush=True)
+            for lp in loops:
+                if lp == "fused" and fused.supported(arm_b, act):
+                    continue
+                for b in batches:
+                    for u in (unrolls if lp == "scan" else [1]):
+                        det: dict = {}
+                        sps, comp, ndiv = bench_closed_loop(arm_b, ctrl, params, q0, b, args.horizon, sensor,
+                                                            actuator=act, unroll=u, detail=det, loop=lp, law_w=law_w)
+                        results["closed_loop"].append({"controller": name, "backend": be, "loop": lp,
+                                                       "actuator": aname, "batch": b, "unroll": u, "steps_per_s": sps,
+                                                       "compile_s": comp, "diverged": ndiv, **det})
+                        k = det.get("kernels_per_step") if lp == "scan" else None
+                        print(f"{label:<10}{be:>8}{lp:>7}{b:>8}{u:>7}{sps:>16,.0f}{sps / c1:>14.2f}x{sps / call:>9.2f}x{comp:>13.1f}"
+                              f"{ndiv:>10}{b / sps * 1e6:>9.1f}{'' if k is None else f'{k:.0f}':>14}"
+                              f"{_mb(det.get('temp_bytes')):>12.1f}", flush=True)
     if args.ga:
         t = cfg["tune"]
         T = int(round(float(t["horizon_s"]) / arm.dt))
         print(f"GA at population {t['population']}, {t['n_scenarios']} scenarios/candidate, {T}-step rollouts, "
               f"{t['generations']} generations:")
-        print(f"{'controller':<10}{'backend':>8}{'stage':>6}{'s/generation':>14}{'candidate-evals/s':>19}{'steps/s':>14}{'compile [s]':>13}")
+        print(f"{'controller':<10}{'backend':>8}{'loop':>7}{'stage':>6}{'s/generation':>14}{'candidate-evals/s':>19}"
+              f"{'steps/s':>14}{'compile [s]':>13}")
         results["ga"] = {}
         for name, (be, arm_b) in ((n, x) for n in names for x in arms.items()):
-            r = bench_ga(arm_b, cfg, name, unroll=unrolls[0])
-            results["ga"][f"{name}/{be}"] = r
-            for tag in ("eso", "law"):
-                if tag in r:
-                    v = r[tag]
-                    print(f"{name:<10}{be:>8}{tag:>6}{v['seconds_per_generation']:>14.3f}{v['candidate_evals_per_s']:>19,.0f}"
-                          f"{v['candidate_evals_per_s'] * T:>14,.0f}{v['compile_s']:>13.1f}", flush=True)
-            print(f"{name:<10}{be:>8} estimated pipeline time (ESO + law + fine-tune, {t['generations']} generations): "
-                  f"{r['pipeline_estimate_s']:.0f} s")
+            for lp in loops:
+                if lp == "fused" and fused.supported(arm_b):
+                    continue
+                r = bench_ga(arm_b, cfg, name, unroll=unrolls[0], loop=lp)
+                results["ga"][f"{name}/{be}" + ("" if lp == "scan" else f"/{lp}")] = r
+                for tag in ("eso", "law"):
+                    if tag in r:
+                        v = r[tag]
+                        print(f"{name:<10}{be:>8}{lp:>7}{tag:>6}{v['seconds_per_generation']:>14.3f}"
+                              f"{v['candidate_evals_per_s']:>19,.0f}{v['candidate_evals_per_s'] * T:>14,.0f}"
+                              f"{v['compile_s']:>13.1f}", flush=True)
+                print(f"{name:<10}{be:>8}{lp:>7} estimated pipeline time (ESO + law + fine-tune, {t['generations']} "
+                      f"generations): {r['pipeline_estimate_s']:.0f} s")
     if args.grad:
         print(f"gradient through the rollout ({args.horizon} steps, jax.checkpoint on the scan body), "
               f"smooth law loss of tune.law_stage:")

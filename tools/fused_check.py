@@ -1,0 +1,77 @@
+"""The fused loop against the vmapped scan on this device: J_e of every rollout, the
+divergence flags and the wall time of each, side by side in one process.
+
+    python tools/fused_check.py [--controllers pid,ladrc,smc,drsmc] [--batch 1600] [--horizon 2000]
+"""
+import argparse
+import time
+
+import drsmc_jax  # noqa: F401  (XLA CPU flag before JAX starts)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from drsmc_jax import config as cfglib
+from drsmc_jax import controllers, fused, loop, objectives, tune
+from drsmc_jax.plant import resolve_backend
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--controllers", default="pid,ladrc,smc,drsmc")
+    ap.add_argument("--batch", type=int, default=1600)
+    ap.add_argument("--horizon", type=int, default=2000)
+    ap.add_argument("--mode", default="auto", help="fused loop mode (auto, xla, pallas, interpret)")
+    args = ap.parse_args()
+    cfg = cfglib.load_config()
+    arm0 = cfglib.arm_from_config(cfg)
+    st = tune.settings_from_config(cfg)
+    q0 = cfglib.q0_from_config(cfg, arm0)
+    B, T = args.batch, args.horizon
+    sc = tune.sample_scenarios(jax.random.PRNGKey(0), B, arm0, q0, st.train, T * arm0.dt)
+    red = objectives.law_reducer(arm0.dt, T, st.law_w, u_scale=np.asarray(arm0.rated_torque))
+    sensor = cfglib.sensor_from_config(cfg)
+    print(f"device {jax.devices()[0]}, dtype {jnp.zeros(0).dtype}, batch {B}, horizon {T}, "
+          f"fused mode {fused.resolve_mode(args.mode)}")
+    for name in args.controllers.split(","):
+        arm = resolve_backend(arm0, "fused")
+        ctrl = controllers.make(name, arm)
+        p0 = cfglib.default_gains(cfg, ctrl, arm.nj, arm)
+        # candidates spread around the defaults, so rollouts differ in gains too
+        scale = 1.0 + 0.2 * (jnp.arange(B) % 7 - 3) / 3
+        params = jax.tree_util.tree_map(lambda x: x[None] * scale.reshape((B,) + (1,) * x.ndim).astype(x.dtype), p0)
+        params = cbase_fix(name, params, p0)
+        runs = {"mjx scan": jax.jit(jax.vmap(loop.make_rollout(resolve_backend(arm0, "mjx"), controllers.make(
+                    name, resolve_backend(arm0, "mjx")), T, sensor=sensor, reducer=red))),
+                "fused scan": jax.jit(jax.vmap(loop.make_rollout(arm, ctrl, T, sensor=sensor, reducer=red))),
+                "fused loop": jax.jit(fused.make_batched(arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode))}
+        out = {}
+        for tag, f in runs.items():
+            t0 = time.perf_counter()
+            r = jax.block_until_ready(f(params, sc))
+            first = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            r = jax.block_until_ready(f(params, sc))
+            sec = time.perf_counter() - t0
+            out[tag] = r
+            print(f"{name:<6} {tag:<11} compile+run {first:7.1f} s, run {sec:8.4f} s = {B * T / sec:14,.0f} steps/s "
+                  f"({sec / T * 1e6:8.2f} us/step), diverged {int(np.sum(np.asarray(r[1])))}", flush=True)
+        ref = np.asarray(out["fused scan"][0][0])
+        for tag in ("mjx scan", "fused loop"):
+            J = np.asarray(out[tag][0][0])
+            ok = np.isfinite(ref) & np.isfinite(J)
+            rel = np.max(np.abs(J - ref)[ok] / np.maximum(np.abs(ref[ok]), 1e-12)) if ok.any() else float("nan")
+            same_div = bool(np.all(np.asarray(out[tag][1]) == np.asarray(out["fused scan"][1])))
+            print(f"{name:<6} {tag} vs fused scan: max rel |dJ_e| {rel:.2e}, same divergence flags {same_div}")
+
+
+def cbase_fix(name, params, p0):
+    """Keep gains the checks need ordered (f_u >= f_l) after scaling."""
+    from drsmc_jax.controllers import base as cbase
+    if name == "drsmc":
+        params = cbase.replace(params, f_l=jnp.minimum(params.bound.f_l, params.bound.f_u))
+    return params
+
+
+if __name__ == "__main__":
+    main()
