@@ -27,14 +27,17 @@ import numpy as np
 from drsmc_jax import loop, scalarize
 
 MODES = ("auto", "xla", "pallas", "interpret")
+# actuators whose apply scalarizes (the network's MLP becomes sums of products with its
+# weights folded in as constants)
+FUSED_ACTUATORS = ("ideal", "mlp")
 
 
 def supported(arm, actuator=None) -> str | None:
     """None if the fused loop applies to this arm and actuator, else why not."""
     if arm.backend != "fused":
         return f"the plant step is '{arm.backend}' (the fused loop needs the fused serial-chain step)"
-    if actuator is not None and actuator.name != "ideal":
-        return f"actuator '{actuator.name}' is not fused (only the ideal actuator is)"
+    if actuator is not None and actuator.name not in FUSED_ACTUATORS:
+        return f"actuator '{actuator.name}' is not fused (only {', '.join(FUSED_ACTUATORS)} are)"
     return None
 
 

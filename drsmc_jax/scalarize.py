@@ -234,28 +234,31 @@ def _eqn(eqn, ins) -> list:
         out = x.copy()
         out[tuple(slice(a, a + n) for a, n in zip(st, ins[1].shape))] = ins[1]
         return [out]
-    if name == "dot_general":
+    if name == "dot_general":  # sums of products, in the contraction's order
         (lc, rc), (lb, rb) = p["dimension_numbers"]
-        if lb or rb:
-            raise NotImplementedError("scalarize: batched dot_general")
         a, b = ins
         out_aval = eqn.outvars[0].aval
         el = jax.core.ShapedArray((), out_aval.dtype)
         mul = lambda x, y: _bind_elementwise(_lax.mul_p, [el, el], el, (x, y), {})
         add = lambda x, y: _bind_elementwise(_lax.add_p, [el, el], el, (x, y), {})
-        a_free = [i for i in range(a.ndim) if i not in lc]
-        b_free = [i for i in range(b.ndim) if i not in rc]
-        am = np.transpose(a, a_free + list(lc)).reshape([a.shape[i] for i in a_free] + [-1])
-        bm = np.transpose(b, b_free + list(rc)).reshape([b.shape[i] for i in b_free] + [-1])
+        a_free = [i for i in range(a.ndim) if i not in lc and i not in lb]
+        b_free = [i for i in range(b.ndim) if i not in rc and i not in rb]
+        # (batch..., free..., contracted) for each side
+        am = np.transpose(a, list(lb) + a_free + list(lc)).reshape(
+            [a.shape[i] for i in lb] + [a.shape[i] for i in a_free] + [-1])
+        bm = np.transpose(b, list(rb) + b_free + list(rc)).reshape(
+            [b.shape[i] for i in rb] + [b.shape[i] for i in b_free] + [-1])
+        nb = len(lb)
+        fbatch, fa, fb = am.shape[:nb], am.shape[nb:-1], bm.shape[nb:-1]
         out = np.empty(tuple(out_aval.shape), object)
-        fa, fb = am.shape[:-1], bm.shape[:-1]
-        for ia in np.ndindex(fa):
-            for ib in np.ndindex(fb):
-                acc = None
-                for x, y in zip(am[ia], bm[ib]):
-                    t = mul(x, y)
-                    acc = t if acc is None else add(acc, t)
-                out[ia + ib] = acc
+        for ibt in np.ndindex(fbatch):
+            for ia in np.ndindex(fa):
+                for ib in np.ndindex(fb):
+                    acc = None
+                    for x, y in zip(am[ibt + ia], bm[ibt + ib]):
+                        t = mul(x, y)
+                        acc = t if acc is None else add(acc, t)
+                    out[ibt + ia + ib] = acc
         return [out]
     if name in ("argmax", "argmin"):  # jnp.select's first true condition, among others
         x, = ins

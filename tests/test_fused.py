@@ -105,6 +105,25 @@ def test_kernel_lowers_to_triton_without_a_gpu(cfg, setup, name):
     assert low.as_text().count("xla.gpu.triton") == 1  # one kernel for the whole loop
 
 
+def test_network_actuator_in_the_fused_loop(cfg, setup):
+    """The twin's actuation MLP (Sec. 3.2) scalarizes too: its weights fold in as constants."""
+    from drsmc_jax import actuation_net as an
+    arms, sc, _, sensor = setup
+    a = arms["fused"]
+    n = 100
+    red = objectives.law_reducer(a.dt, n, tune.settings_from_config(cfg).law_w, u_scale=np.asarray(a.rated_torque))
+    net = an.ActuationNet(an.init_params(jax.random.PRNGKey(0), a.nj), an.Norm(
+        jnp.zeros((a.nj, 2 * an.HISTORY)), 10 * jnp.ones((a.nj, 2 * an.HISTORY)), jnp.zeros(a.nj), jnp.ones(a.nj)),
+        an.HISTORY, 1.0 / a.dt, a.joint_names)
+    act = an.mlp_actuator(net, a.rated_torque)
+    c = controllers.make("smc", a)
+    p = _batched_gains(cfg, c, a, sc.q0.shape[0])
+    (J0, _), d0 = jax.jit(jax.vmap(loop.make_rollout(a, c, n, sensor=sensor, reducer=red, actuator=act)))(p, sc)
+    (J, _), d = jax.jit(fused.make_batched(a, c, n, sensor=sensor, reducer=red, actuator=act, mode="xla"))(p, sc)
+    np.testing.assert_allclose(np.asarray(J), np.asarray(J0), rtol=1e-10)
+    np.testing.assert_array_equal(np.asarray(d), np.asarray(d0))
+
+
 def test_ga_makes_the_same_choices_with_the_fused_loop(arm):
     from tests.test_tuning import TINY
     cfg = cfglib.load_config(overrides=TINY + ["tune.generations=3"])
@@ -127,8 +146,8 @@ def test_loop_choice_and_refusals(arm):
         fused.chosen("kernel", fused_arm)
     assert fused.chosen("fused", fused_arm) and not fused.chosen("scan", fused_arm)
     assert fused.chosen("auto", fused_arm) == (jax.default_backend() == "gpu")
-    net_like = type("A", (), {"name": "mlp"})()
-    assert "actuator 'mlp'" in fused.supported(fused_arm, net_like)
+    net_like = type("A", (), {"name": "friction_model"})()
+    assert "actuator 'friction_model'" in fused.supported(fused_arm, net_like)
     with pytest.raises(ValueError, match="mode must be one of"):
         fused.resolve_mode("cuda")
     with pytest.raises(cfglib.ConfigError, match="tune.loop"):
@@ -143,7 +162,8 @@ def test_scalarize_matches_jax_on_its_primitives(rng):
         d = m @ jnp.arange(4.0) + jnp.sum(m[:, 1:3], axis=1)
         sel = jnp.select([x > 0.5, y < 0.2], [x, y], -1.0)
         c = jax.lax.scan(lambda c, _: (jnp.tanh(c) + 0.5 * c, None), x, None, length=3)[0]
-        return (jnp.clip(d, -1.0, 3.0), sel, jnp.max(jnp.abs(m), axis=0), c * k, m.T[2], jnp.argmax(m, axis=0))
+        bd = jnp.einsum("ij,ijk->ik", m[:, :2], jnp.ones((3, 2, 2)) + m[:, None, 2:])  # batched dot
+        return (jnp.clip(d, -1.0, 3.0), sel, jnp.max(jnp.abs(m), axis=0), c * k, m.T[2], jnp.argmax(m, axis=0), bd)
 
     B = 5
     xs, ys = rng.normal(size=(B, 4)), rng.uniform(size=(B, 4))
