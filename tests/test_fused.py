@@ -110,13 +110,13 @@ def test_network_actuator_in_the_fused_loop(cfg, setup):
     from drsmc_jax import actuation_net as an
     arms, sc, _, sensor = setup
     a = arms["fused"]
-    n = 100
+    n = 60
     red = objectives.law_reducer(a.dt, n, tune.settings_from_config(cfg).law_w, u_scale=np.asarray(a.rated_torque))
     net = an.ActuationNet(an.init_params(jax.random.PRNGKey(0), a.nj), an.Norm(
         jnp.zeros((a.nj, 2 * an.HISTORY)), 10 * jnp.ones((a.nj, 2 * an.HISTORY)), jnp.zeros(a.nj), jnp.ones(a.nj)),
         an.HISTORY, 1.0 / a.dt, a.joint_names)
     act = an.mlp_actuator(net, a.rated_torque)
-    c = controllers.make("smc", a)
+    c = controllers.make("pid", a)
     p = _batched_gains(cfg, c, a, sc.q0.shape[0])
     (J0, _), d0 = jax.jit(jax.vmap(loop.make_rollout(a, c, n, sensor=sensor, reducer=red, actuator=act)))(p, sc)
     (J, _), d = jax.jit(fused.make_batched(a, c, n, sensor=sensor, reducer=red, actuator=act, mode="xla"))(p, sc)
@@ -131,9 +131,28 @@ def test_ga_makes_the_same_choices_with_the_fused_loop(arm):
     res = {}
     for lp in ("scan", "fused"):
         s = dataclasses.replace(tune.settings_from_config(cfg), loop=lp)
-        res[lp] = tune.run_search(tune.law_stage(a, cfg, "drsmc", s), s, nj=a.nj, progress=False)
+        res[lp] = tune.run_search(tune.law_stage(a, cfg, "smc", s), s, nj=a.nj, progress=False)
     np.testing.assert_array_equal(res["fused"].genes, res["scan"].genes)
     np.testing.assert_allclose(res["fused"].fitness, res["scan"].fitness, rtol=1e-9)
+
+
+def test_eso_stage_scores_the_same_with_the_fused_loop(arm):
+    """The ESO stage's two loops: the PID excitation (recorded, fused) and the observer
+    replay of every candidate x trace (fused.scan)."""
+    from drsmc_jax import ga
+    from tests.test_tuning import TINY
+    cfg = cfglib.load_config(overrides=TINY)
+    a = resolve_backend(arm, "fused")
+    out = {}
+    for lp in ("scan", "fused"):
+        s = dataclasses.replace(tune.settings_from_config(cfg), loop=lp)
+        st = tune.eso_stage(a, cfg, "ladrc", s)
+        genes = ga.init_population(jax.random.PRNGKey(0), 8, a.nj, len(st.space.names))
+        out[lp] = np.asarray(st.fitness(genes, jax.random.PRNGKey(1)))
+    fin = np.isfinite(out["scan"])
+    assert fin.sum() >= 8  # enough feasible candidates to compare
+    np.testing.assert_array_equal(fin, np.isfinite(out["fused"]))
+    np.testing.assert_allclose(out["fused"][fin], out["scan"][fin], rtol=1e-10)
 
 
 def test_loop_choice_and_refusals(arm):

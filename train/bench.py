@@ -360,7 +360,7 @@ def main(argv=None):
                         results["closed_loop"].append({"controller": name, "backend": be, "loop": lp,
                                                        "actuator": aname, "batch": b, "unroll": u, "steps_per_s": sps,
                                                        "compile_s": comp, "diverged": ndiv, **det})
-                        k = det.get("kernels_per_step") if lp == "scan" else None
+                        k = det.get("kernels_per_step")  # none found: no XLA loop (the kernel loops inside)
                         print(f"{label:<10}{be:>8}{lp:>7}{b:>8}{u:>7}{sps:>16,.0f}{sps / c1:>14.2f}x{sps / call:>9.2f}x{comp:>13.1f}"
                               f"{ndiv:>10}{b / sps * 1e6:>9.1f}{'' if k is None else f'{k:.0f}':>14}"
                               f"{_mb(det.get('temp_bytes')):>12.1f}", flush=True)

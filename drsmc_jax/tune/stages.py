@@ -22,7 +22,7 @@ from drsmc_jax import controllers, eso as eso_lib, fused, ga, objectives
 from drsmc_jax.config import ConfigError, default_gains, q0_from_config, sensor_from_config
 from drsmc_jax.controllers import base as cbase
 from drsmc_jax.linalg import spd_solve
-from drsmc_jax.loop import make_rollout
+from drsmc_jax.loop import ALL_FIELDS, Trace, make_rollout
 from drsmc_jax.nominal import make_nominal
 from drsmc_jax.tune.settings import TuneSettings, sample_scenarios
 from drsmc_jax.tune.space import _feasible, assemble, space_for
@@ -93,11 +93,20 @@ class Stage(NamedTuple):
     feasible: Callable = lambda params: None  # params -> (P, nj) bool, or None (no constraint)
 
 
-def _excitation(arm, cfg, horizon, unroll: int):
+def _excitation(arm, cfg, horizon, unroll: int, use_fused: bool = False):
     pid = controllers.make("pid", arm)
     p = default_gains(cfg, pid, arm.nj, arm)
-    run = make_rollout(arm, pid, horizon, sensor=sensor_from_config(cfg), record=("q", "dq", "q_meas", "tau"),
-                       unroll=unroll)
+    rec = ("q", "dq", "q_meas", "tau")
+    if use_fused:
+        frun = fused.make_batched(arm, pid, horizon, sensor=sensor_from_config(cfg), record=rec)
+
+        def run(params, sc):
+            S = sc.q0.shape[0]
+            out = frun(jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (S,) + x.shape), params), sc)
+            return Trace(**{f: out.get(f) for f in ALL_FIELDS}, diverged=out["diverged"])
+
+        return run, p
+    run = make_rollout(arm, pid, horizon, sensor=sensor_from_config(cfg), record=rec, unroll=unroll)
     return jax.vmap(run, in_axes=(None, 0)), p
 
 
@@ -109,7 +118,8 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     base = default_gains(cfg, ctrl, arm.nj, arm) if base is None else base
     space = space_for(cfg, f"eso_{controller}", ctrl.params_type, arm.nj)
     horizon = int(round(settings.horizon_s / arm.dt))
-    excite, pid_p = _excitation(arm, cfg, horizon, settings.unroll)
+    use_fused = fused.chosen(settings.loop, arm)
+    excite, pid_p = _excitation(arm, cfg, horizon, settings.unroll, use_fused)
     q0 = q0_from_config(cfg, arm)
     dt = arm.dt
     w = settings.eso_w
@@ -129,32 +139,51 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
             acc = None
         return dict(y=tr.q_meas, q=tr.q, dq=tr.dq, u=u, acc=acc, diverged=tr.diverged)
 
-    def replay(p, d):
-        """J (nj,) of ESO params p ((nj,) leaves) on one excitation trace d."""
+    def replay_parts(p, d):
+        """(fixed, carry0, xs) of ESO params p ((nj,) leaves) on one excitation trace d."""
         b0 = p.law.b0 if controller == "ladrc" else b0_model
-        st = eso_lib.eso_init(p.eso, d["y"][0], dt)
-        T = d["y"].shape[0]
-
-        def body(carry, k):
-            s, j1, j2 = carry
-            b0u_prev = (b0 * d["u"][k - 1] if controller == "ladrc" else d["acc"][k - 1])
-            b0u_prev = jnp.where(k > 0, b0u_prev, 0.0)
-            s = eso_lib.eso_update(s, b0u_prev, d["y"][k])
-            z = s.z
-            t = k * dt
-            j1 = j1 + (w.l01 * t * jnp.abs(z[:, 0] - d["q"][k]) + w.l02 * t * jnp.abs(z[:, 1] - d["dq"][k]))
-            a, b = d["u"][k], w.l03 * b0 * z[:, 2]
-            j2 = jnp.maximum(j2, (a * a + b * b) / (jnp.abs(a * b) + w.j2_eps ** 2))
-            return (s, j1, j2), None
-
+        v = d["u"] if controller == "ladrc" else d["acc"]
+        v_prev = jnp.concatenate([jnp.zeros_like(v[:1]), v[:-1]])  # the input held over the last period
         z0 = jnp.zeros(arm.nj, d["y"].dtype)
-        (s, j1, j2), _ = jax.lax.scan(body, (st, z0, z0), jnp.arange(T), unroll=settings.unroll)
+        return b0, (eso_lib.eso_init(p.eso, d["y"][0], dt), z0, z0), (d["y"], d["q"], d["dq"], d["u"], v_prev)
+
+    def replay_step(b0, carry, x, k):
+        s, j1, j2 = carry
+        y, q, dq, u, v_prev = x
+        b0u_prev = jnp.where(k > 0, b0 * v_prev if controller == "ladrc" else v_prev, 0.0)
+        s = eso_lib.eso_update(s, b0u_prev, y)
+        z = s.z
+        t = k * dt
+        j1 = j1 + (w.l01 * t * jnp.abs(z[:, 0] - q) + w.l02 * t * jnp.abs(z[:, 1] - dq))
+        a, b = u, w.l03 * b0 * z[:, 2]
+        j2 = jnp.maximum(j2, (a * a + b * b) / (jnp.abs(a * b) + w.j2_eps ** 2))
+        return (s, j1, j2), None
+
+    def replay_J(carry, T):
+        _, j1, j2 = carry
         J = w.l1 * j1 * dt / (T * dt) + w.l2 * j2
         return jnp.where(jnp.isfinite(J), J, jnp.inf)
 
+    def replay(p, d):
+        """J (nj,) of ESO params p ((nj,) leaves) on one excitation trace d."""
+        fixed, c0, xs = replay_parts(p, d)
+        T = d["y"].shape[0]
+        c, _ = jax.lax.scan(lambda c, xk: replay_step(fixed, c, xk[0], xk[1]), c0, (xs, jnp.arange(T)),
+                            unroll=settings.unroll)
+        return replay_J(c, T)
+
     def score(params, d):
         """params (P, nj) leaves; d batched over S -> (P, nj)."""
-        J = jax.vmap(lambda p: jax.vmap(lambda dd: replay(p, dd))(d))(params)  # (P, S, nj)
+        if use_fused:  # every candidate x trace pair in one fused scan (one kernel on a GPU)
+            P, S = jax.tree_util.tree_leaves(params)[0].shape[0], d["y"].shape[0]
+            pp = jax.tree_util.tree_map(lambda x: jnp.repeat(x, S, axis=0), params)
+            dd = {k: jnp.tile(v, (P,) + (1,) * (v.ndim - 1)) for k, v in d.items() if v is not None}
+            fixed, c0, xs = jax.vmap(replay_parts)(pp, dd)
+            T = d["y"].shape[1]
+            c, _ = fused.scan(replay_step, fixed, c0, jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), xs), T)
+            J = jax.vmap(lambda cc: replay_J(cc, T))(c).reshape(P, S, -1)
+        else:
+            J = jax.vmap(lambda p: jax.vmap(lambda dd: replay(p, dd))(d))(params)  # (P, S, nj)
         return jnp.where(d["diverged"][None, :, None], jnp.inf, J).mean(1)
 
     def feasible(params):
