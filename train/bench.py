@@ -10,7 +10,9 @@ Steps/s counts control steps x batch elements (one control step = n_substeps
 physics steps; default 1). MuJoCo C is measured in the same process on the
 same host: mj_step through mujoco.rollout with one thread, and with one thread
 per core, applying torques through qfrc_applied (no controller, no friction
-model: a lower bound on the work the closed loop does).
+model: a lower bound on the work the closed loop does). "vs C 1-thread" divides
+each row by a single-thread C run made right before that row (the host's speed
+drifts over minutes; the header's figures are from the start).
 
 Each closed-loop row also gives the kernels XLA launches per control step (the
 non-trivial instructions of the scan's loop body, from the compiled HLO) and
@@ -355,13 +357,16 @@ def main(argv=None):
                 for b in batches:
                     for u in (unrolls if lp == "scan" else [1]):
                         det: dict = {}
+                        # MuJoCo C again right before the row: the host's speed drifts over minutes
+                        c1_row = bench_mujoco_c(arm, 1, args.c_batch, args.horizon, np.asarray(q0))
                         sps, comp, ndiv = bench_closed_loop(arm_b, ctrl, params, q0, b, args.horizon, sensor,
                                                             actuator=act, unroll=u, detail=det, loop=lp, law_w=law_w)
                         results["closed_loop"].append({"controller": name, "backend": be, "loop": lp,
                                                        "actuator": aname, "batch": b, "unroll": u, "steps_per_s": sps,
-                                                       "compile_s": comp, "diverged": ndiv, **det})
+                                                       "compile_s": comp, "diverged": ndiv,
+                                                       "mujoco_c_single_thread_beside": c1_row, **det})
                         k = det.get("kernels_per_step")  # none found: no XLA loop (the kernel loops inside)
-                        print(f"{label:<10}{be:>8}{lp:>7}{b:>8}{u:>7}{sps:>16,.0f}{sps / c1:>14.2f}x{sps / call:>9.2f}x{comp:>13.1f}"
+                        print(f"{label:<10}{be:>8}{lp:>7}{b:>8}{u:>7}{sps:>16,.0f}{sps / c1_row:>14.2f}x{sps / call:>9.2f}x{comp:>13.1f}"
                               f"{ndiv:>10}{b / sps * 1e6:>9.1f}{'' if k is None else f'{k:.0f}':>14}"
                               f"{_mb(det.get('temp_bytes')):>12.1f}", flush=True)
     if args.ga:
