@@ -1,22 +1,23 @@
-"""The fused closed loop: a batch of rollouts reduced to their objective in one loop
-whose body is straight-line code over (batch,) vectors.
+"""The fused closed loop: a batch of rollouts in one loop whose body is straight-line
+code over (batch,) vectors.
 
-The step is `loop.py`'s own (sensor, controller, actuator, fused serial-chain plant,
-divergence guard) with the reducer's update, traced once at one rollout's shapes and
-rewritten per element by `scalarize.py`: one source for the control math. Then
-  - "xla": a `lax.scan` whose body is that code (the CPU path: a few loop fusions
-    per step instead of a vmapped scan's many small kernels);
+`scan` takes any body written for ONE rollout (here loop.py's own step: sensor,
+controller, actuator, fused serial-chain plant, divergence guard, plus a reducer's
+update or recorded fields), traces it once at one rollout's shapes and rewrites it per
+element with `scalarize.py`: one source for the control math. Then
   - "pallas": one Pallas (Triton) kernel per batch, each program running a block of
-    rollouts through all `horizon` steps with its state in registers (the GPU path:
-    one launch instead of tens of kernels per control step);
-  - "interpret": that kernel in Pallas's interpreter (CPU tests of the kernel);
+    rollouts through all steps in an in-kernel loop (the GPU path: one launch for the
+    whole rollout instead of tens of kernels per control step);
+  - "xla": a `lax.scan` of that code (on the 2-core CPU slower than the vmapped scan of
+    the fused plant step, BENCHMARKS.md: XLA splits it into about as many loops);
+  - "interpret": the kernel in Pallas's interpreter (CPU tests of the GPU path);
   - "auto": "pallas" on a GPU, else "xla".
 The sensor noise is drawn ahead with the sensor's own `draw` (the same numbers as the
 scan), since the kernel cannot run the PRNG; init (the ESO's gains) and the reducer's
 finalize run outside the loop as plain vmapped JAX.
 
-`supported` says why a setup cannot take this path (the MJX plant step, a network
-actuator); callers then use `loop.make_rollout` under `vmap`.
+`supported` says why a setup cannot take this path (the MJX plant step, an actuator
+that is not fused); callers then use `loop.make_rollout` under `vmap`.
 """
 from __future__ import annotations
 
