@@ -289,11 +289,11 @@ def chosen(loop_setting: str, arm, actuator=None) -> bool:
 
 
 def crossed(run):
-    """`run` (paired batch) as `batched(params (P, ...), scenario (S, ...))` over every
-    candidate x scenario pair: results (P, S, ...), like vmap(vmap(rollout))."""
+    """`run` (paired batch) as `batched(params (P, ...), data (S, ...))` over every
+    candidate x scenario (or trace) pair: results (P, S, ...), like vmap(vmap(rollout))."""
     def batched(params, scen):
         P = jax.tree_util.tree_leaves(params)[0].shape[0]
-        S = scen.q0.shape[0]
+        S = jax.tree_util.tree_leaves(scen)[0].shape[0]
         pp = jax.tree_util.tree_map(lambda x: jnp.repeat(x, S, axis=0), params)
         ss = jax.tree_util.tree_map(lambda x: jnp.tile(x, (P,) + (1,) * (x.ndim - 1)), scen)
         out = run(pp, ss)

@@ -172,16 +172,17 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
                             unroll=settings.unroll)
         return replay_J(c, T)
 
+    def replay_paired(pp, dd):
+        """J (B, nj) of candidate i on trace i, for a paired batch, as one fused scan."""
+        fixed, c0, xs = jax.vmap(replay_parts)(pp, dd)
+        T = dd["y"].shape[1]
+        c, _ = fused.scan(replay_step, fixed, c0, jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), xs), T)
+        return jax.vmap(lambda cc: replay_J(cc, T))(c)
+
     def score(params, d):
         """params (P, nj) leaves; d batched over S -> (P, nj)."""
         if use_fused:  # every candidate x trace pair in one fused scan (one kernel on a GPU)
-            P, S = jax.tree_util.tree_leaves(params)[0].shape[0], d["y"].shape[0]
-            pp = jax.tree_util.tree_map(lambda x: jnp.repeat(x, S, axis=0), params)
-            dd = {k: jnp.tile(v, (P,) + (1,) * (v.ndim - 1)) for k, v in d.items() if v is not None}
-            fixed, c0, xs = jax.vmap(replay_parts)(pp, dd)
-            T = d["y"].shape[1]
-            c, _ = fused.scan(replay_step, fixed, c0, jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), xs), T)
-            J = jax.vmap(lambda cc: replay_J(cc, T))(c).reshape(P, S, -1)
+            J = fused.crossed(replay_paired)(params, d)
         else:
             J = jax.vmap(lambda p: jax.vmap(lambda dd: replay(p, dd))(d))(params)  # (P, S, nj)
         return jnp.where(d["diverged"][None, :, None], jnp.inf, J).mean(1)
