@@ -107,6 +107,20 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
     return carry, (jax.tree_util.tree_unflatten(y_tree, ys) if y_kinds else shapes_out[1])
 
 
+def _used_signals(body, args) -> list:
+    """Per leaf of args[2][1] (the step's signals), whether body's outputs depend on it
+    (one rollout's shapes: batch on axis 0 of fixed and carry, steps and batch on xs)."""
+    from jax._src.interpreters import partial_eval as pe
+    fixed, carry, (noise, sig) = args
+    one = lambda lead: lambda x: jax.ShapeDtypeStruct(x.shape[lead:], x.dtype)
+    absf = jax.tree_util.tree_map(one(1), (fixed, carry))
+    absx = jax.tree_util.tree_map(one(2), (noise, sig))
+    closed = jax.make_jaxpr(lambda f, c, x: body(f, c, x, jnp.int32(0)))(*absf, absx)
+    _, used = pe.dce_jaxpr(closed.jaxpr, [True] * len(closed.jaxpr.outvars))
+    n_before = len(jax.tree_util.tree_leaves(absf)) + len(jax.tree_util.tree_leaves(absx[0]))
+    return list(used[n_before:n_before + len(jax.tree_util.tree_leaves(sig))])
+
+
 def _objs(vecs, kinds) -> list:
     out, i = [], 0
     for s, _ in kinds:
@@ -130,57 +144,103 @@ def _storage(dtype):
     return jnp.dtype(jnp.int32) if jnp.dtype(dtype) == jnp.bool_ else jnp.dtype(dtype)
 
 
+# Values per memory access in the kernel. Triton's coalescing pass computes, for every
+# load and store, the slice of all ops connected to it (quadratic in the kernel's size),
+# so its compile time grows with the number of accesses x the square of the code: one
+# (block, CHUNK) access instead of CHUNK (block,) ones cut it (BENCHMARKS.md).
+CHUNK = 256
+
+
+def _chunks(n: int) -> tuple[int, int]:
+    """(values per access, accesses) for n values: power-of-2 widths (Triton's split/join)."""
+    if n == 0:
+        return 1, 0
+    w = min(CHUNK, 1 << (n - 1).bit_length())
+    return w, -(-n // w)
+
+
+def _split_cols(x, w):
+    """(block, w) -> w (block,) vectors, in order (halving splits)."""
+    return [p.reshape(x.shape[0]) for p in jnp.split(x, w, axis=1)] if w > 1 else [x.reshape(x.shape[0])]
+
+
+def _join_cols(vecs):
+    """len 2^m list of (block,) vectors -> (block, 2^m), in order (pairwise joins)."""
+    parts = [v[:, None] for v in vecs]
+    while len(parts) > 1:
+        parts = [jnp.swapaxes(jnp.stack([a, b], axis=-1), 1, 2).reshape(a.shape[0], 2 * a.shape[1])
+                 for a, b in zip(parts[::2], parts[1::2])]
+    return parts[0]
+
+
 def _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds, length, one_step, block,
                  num_warps, interpret):
     """The whole scan as one pallas_call: program i runs rollouts [i*block, (i+1)*block).
-    Every input is packed per storage dtype into a flat array of (n * Bp,) columns (xs:
-    (length, n, Bp)) and read as (block,) slices; the carry and the ys come back the same way."""
+    Inputs are packed per storage dtype as (Bp, R) arrays (xs and ys: (length, Bp, R)),
+    one rollout's values contiguous, and moved in (block, w) chunks (CHUNK above)."""
     from jax.experimental import pallas as pl
 
     B = carry_leaves[0].shape[0]
     Bp = -(-B // block) * block
 
-    def columns(x, lead):  # (*lead, B, *s) -> (*lead, n, Bp) in its storage dtype
+    def columns(x, lead):  # (*lead, B, *s) -> (*lead, Bp, n) in its storage dtype
         x = x.reshape(x.shape[:lead + 1] + (-1,)).astype(_storage(x.dtype))
-        x = jnp.moveaxis(x, lead, -1)
-        return jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, Bp - B)], mode="edge")
+        return jnp.pad(x, [(0, 0)] * lead + [(0, Bp - B), (0, 0)], mode="edge")
 
-    def pack(leaves, lead):  # -> ({dtype: flat array}, [(dtype, row)] per element)
-        groups, slots = {}, []
-        for x in leaves:
-            c = columns(x, lead)
-            g = groups.setdefault(c.dtype, [])
-            base = sum(a.shape[-2] for a in g)
-            slots += [(c.dtype, base + i) for i in range(c.shape[-2])]
-            g.append(c)
-        flat = {d: jnp.concatenate(g, axis=-2).reshape(-1) for d, g in groups.items()}
-        rows = {d: sum(a.shape[-2] for a in g) for d, g in groups.items()}
-        return flat, slots, rows
-
-    def out_slots(kinds):
-        rows, slots = {}, []
+    def layout(kinds):  # -> ([(dtype, col)] per element, {dtype: (width, n chunks)})
+        cols, slots = {}, []
         for s, d in kinds:
             st = _storage(d)
             for _ in range(int(np.prod(s))):
-                slots.append((st, rows.get(st, 0)))
-                rows[st] = rows.get(st, 0) + 1
-        return slots, rows
+                slots.append((st, cols.get(st, 0)))
+                cols[st] = cols.get(st, 0) + 1
+        return slots, {d: _chunks(n) for d, n in cols.items()}
 
-    in_flat, in_slots, _ = pack(fixed_leaves + carry_leaves, 0)
-    x_flat, x_slots, x_rows = pack(x_leaves, 1) if x_leaves else ({}, [], {})
-    c_slots, c_rows = out_slots(c_kinds)
-    y_slots, y_rows = out_slots(y_kinds)
-    in_keys, x_keys, c_keys, y_keys = list(in_flat), list(x_flat), list(c_rows), list(y_rows)
-    dtypes_in = [x.dtype for x in fixed_leaves for _ in range(int(np.prod(x.shape[1:])))] + \
-        [d for s, d in c_kinds for _ in range(int(np.prod(s)))]
-    dtypes_x = [d for s, d in x_kinds for _ in range(int(np.prod(s)))]
+    def pack(leaves, lead, shape):  # -> {dtype: (*lead, Bp, w * n chunks)}
+        groups = {}
+        for x in leaves:
+            c = columns(x, lead)
+            groups.setdefault(c.dtype, []).append(c)
+        out = {}
+        for d, g in groups.items():
+            a = jnp.concatenate(g, axis=-1)
+            w, n = shape[d]
+            out[d] = jnp.pad(a, [(0, 0)] * (lead + 1) + [(0, w * n - a.shape[-1])])
+        return out
+
+    in_kinds = [(x.shape[1:], x.dtype) for x in fixed_leaves] + c_kinds
+    in_slots, in_shape = layout(in_kinds)
+    x_slots, x_shape = layout(x_kinds)
+    c_slots, c_shape = layout(c_kinds)
+    y_slots, y_shape = layout(y_kinds)
+    in_arr = pack(fixed_leaves + carry_leaves, 0, in_shape)
+    x_arr = pack(x_leaves, 1, x_shape) if x_leaves else {}
+    in_keys, x_keys, c_keys, y_keys = list(in_arr), list(x_arr), list(c_shape), list(y_shape)
+    kind_of = lambda kinds: [d for s, d in kinds for _ in range(int(np.prod(s)))]
+    dtypes_in, dtypes_x = kind_of(in_kinds), kind_of(x_kinds)
     n_fixed = sum(int(np.prod(x.shape[1:])) for x in fixed_leaves)
-    fixed_kinds = [(x.shape[1:], x.dtype) for x in fixed_leaves]
+    fixed_kinds = in_kinds[:len(fixed_leaves)]
 
-    def load(ref, row, b0, dtype, rows=None, k=None):
-        off = row * Bp if k is None else (k * rows + row) * Bp
-        v = ref[pl.ds(off + b0, block)]
-        return v != 0 if jnp.dtype(dtype) == jnp.bool_ else v
+    def read(refs, shape, slots, dtypes, b0, k=None):
+        cols = {}
+        for d, (w, n) in shape.items():
+            cols[d] = []
+            for c in range(n):
+                idx = (pl.ds(b0, block), pl.ds(c * w, w))
+                cols[d] += _split_cols(refs[d][idx if k is None else (k,) + idx], w)
+        return [cols[st][col] != 0 if jnp.dtype(d) == jnp.bool_ else cols[st][col]
+                for (st, col), d in zip(slots, dtypes)]
+
+    def write(refs, shape, slots, vecs, b0, k=None):
+        cols = {d: [None] * (w * n) for d, (w, n) in shape.items()}
+        for v, (st, col) in zip(vecs, slots):
+            cols[st][col] = v.astype(st)
+        for d, (w, n) in shape.items():
+            zero = jnp.zeros((block,), d)
+            for c in range(n):
+                chunk = _join_cols([zero if v is None else v for v in cols[d][c * w:(c + 1) * w]])
+                idx = (pl.ds(b0, block), pl.ds(c * w, w))
+                refs[d][idx if k is None else (k,) + idx] = chunk
 
     def kernel(*refs):
         it = iter(refs)
@@ -189,41 +249,39 @@ def _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds
         r_c = {d: next(it) for d in c_keys}
         r_y = {d: next(it) for d in y_keys}
         b0 = pl.program_id(0) * block
-        vals = [load(r_in[st], row, b0, d) for (st, row), d in zip(in_slots, dtypes_in)]
+        vals = read(r_in, in_shape, in_slots, dtypes_in, b0)
         fixed_objs = _objs(vals[:n_fixed], fixed_kinds)
 
         def body(k, c_vecs):
             k = k.astype(jnp.int32)
-            x_vecs = [load(r_x[st], row, b0, d, x_rows[st], k) for (st, row), d in zip(x_slots, dtypes_x)]
+            x_vecs = read(r_x, x_shape, x_slots, dtypes_x, b0, k) if x_slots else []
             c_vecs, y_vecs = one_step(fixed_objs, c_vecs, x_vecs, k, (block,))
-            for v, (st, row) in zip(y_vecs, y_slots):
-                r_y[st][pl.ds((k * y_rows[st] + row) * Bp + b0, block)] = v.astype(st)
+            if y_slots:
+                write(r_y, y_shape, y_slots, y_vecs, b0, k)
             return c_vecs
 
         c_vecs = jax.lax.fori_loop(0, length, body, tuple(vals[n_fixed:]))
-        for v, (st, row) in zip(c_vecs, c_slots):
-            r_c[st][pl.ds(row * Bp + b0, block)] = v.astype(st)
+        write(r_c, c_shape, c_slots, c_vecs, b0)
 
     kw = {}
     if not interpret:
         from jax.experimental.pallas import triton as plgpu
         kw["compiler_params"] = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
-    out_shape = [jax.ShapeDtypeStruct((c_rows[d] * Bp,), d) for d in c_keys] + \
-        [jax.ShapeDtypeStruct((length * y_rows[d] * Bp,), d) for d in y_keys]
+    out_shape = [jax.ShapeDtypeStruct((Bp, w * n), d) for d, (w, n) in c_shape.items()] + \
+        [jax.ShapeDtypeStruct((length, Bp, w * n), d) for d, (w, n) in y_shape.items()]
     outs = pl.pallas_call(kernel, grid=(Bp // block,), out_shape=out_shape, interpret=interpret, **kw)(
-        *[in_flat[d] for d in in_keys], *[x_flat[d] for d in x_keys])
+        *[in_arr[d] for d in in_keys], *[x_arr[d] for d in x_keys])
     c_out = dict(zip(c_keys, outs[:len(c_keys)]))
-    y_out = {d: o.reshape(length, y_rows[d], Bp) for d, o in zip(y_keys, outs[len(c_keys):])}
+    y_out = dict(zip(y_keys, outs[len(c_keys):]))
 
     def unstore(v, dtype):
         return v != 0 if jnp.dtype(dtype) == jnp.bool_ else v
 
-    c_vecs = [unstore(c_out[st][row * Bp:row * Bp + B], d)
-              for (st, row), d in zip(c_slots, [d for s, d in c_kinds for _ in range(int(np.prod(s)))])]
+    c_vecs = [unstore(c_out[st][:B, col], d) for (st, col), d in zip(c_slots, kind_of(c_kinds))]
     ys, i = [], 0
     for s, d in y_kinds:
         n = int(np.prod(s))
-        cols = [unstore(y_out[st][:, row, :B], d) for st, row in y_slots[i:i + n]]
+        cols = [unstore(y_out[st][:, :B, col], d) for st, col in y_slots[i:i + n]]
         ys.append((jnp.stack(cols, -1) if n else jnp.zeros((length, B, 0), d)).reshape((length, B) + tuple(s)))
         i += n
     return c_vecs, ys
@@ -246,10 +304,11 @@ def make_batched(arm, controller, horizon: int, *, sensor, reducer: loop.Reducer
     if sens.draw is None or sens.read_with is None:
         raise ValueError(f"fused loop: sensor '{sens.name}' cannot draw its noise ahead")
 
-    def body(fixed, carry, noise, k):
+    def body(fixed, carry, x, k):
         params, scen = fixed
         inner, acc = carry
-        inner, rec = step(params, scen, inner, k, noise)
+        noise, signals = x
+        inner, rec = step(params, scen, inner, k, noise, signals)
         if reducer is not None:
             return (inner, reducer.update(acc, rec, k)), None
         return (inner, acc), {f: rec[f] for f in record}
@@ -260,7 +319,19 @@ def make_batched(arm, controller, horizon: int, *, sensor, reducer: loop.Reducer
         acc0 = () if reducer is None else jax.vmap(lambda q0: reducer.init(arm.nj, dtype))(scen.q0)
         ks = jnp.arange(horizon)
         noise = jax.vmap(lambda k: jax.vmap(lambda key, q0: sens.draw(key, k, q0))(scen.key, scen.q0))(ks)
-        (inner, acc), ys = scan(body, (params, scen), (inner0, acc0), noise, horizon, mode=mode, block=block,
+        # the reference and the disturbance depend on time alone: computed ahead like the
+        # noise, so the kernel holds neither their parameters nor their sines
+        signals = jax.vmap(lambda k: jax.vmap(lambda s: loop.time_signals(s, k * arm.dt))(scen))(ks)
+        used = _used_signals(body, ((params, scen), (inner0, acc0), (noise, signals)))
+        zeros = [jnp.zeros(x.shape[2:], x.dtype) for x in signals]
+
+        def body_used(fixed, carry, x, k):  # unused signals are not moved at all
+            noise, sig = x
+            it = iter(sig)
+            return body(fixed, carry, (noise, tuple(next(it) if u else z for u, z in zip(used, zeros))), k)
+
+        xs = (noise, tuple(x for x, u in zip(signals, used) if u))
+        (inner, acc), ys = scan(body_used, (params, scen), (inner0, acc0), xs, horizon, mode=mode, block=block,
                                 num_warps=num_warps)
         if reducer is not None:
             return jax.vmap(reducer.finalize)(acc), inner[-1]

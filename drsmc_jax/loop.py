@@ -54,6 +54,13 @@ class Reducer(NamedTuple):
     finalize: object  # acc -> result
 
 
+def time_signals(scenario: Scenario, t):
+    """What a step reads of the scenario at time t, none of it state-dependent:
+    (q_ref, dq_ref, ddq_ref, disturbance torque)."""
+    return (reference_value(scenario.ref, t), *reference_derivatives(scenario.ref, t),
+            disturbance_value(scenario.dist, t))
+
+
 def _make_step(arm, controller, sensor, actuator, q_bound, dq_bound, mjx_model):
     act = actuator if actuator is not None else actuator_lib.ideal(arm.rated_torque)
     sens = sensor if isinstance(sensor, sensor_lib.Sensor) else sensor_lib.encoder(sensor)
@@ -65,21 +72,20 @@ def _make_step(arm, controller, sensor, actuator, q_bound, dq_bound, mjx_model):
         return (ps0, controller.init(params, q0), sens.init(q0, scenario.key),
                 act.init(arm.nj, q0.dtype), jnp.asarray(False))
 
-    def step(params, scenario, carry, k, noise=None):
+    def step(params, scenario, carry, k, noise=None, signals=None):
         """One control period; `noise`, when given, is the sensor noise drawn ahead
-        (sens.draw at step k), else the sensor draws it."""
+        (sens.draw at step k), else the sensor draws it; `signals`, when given, is
+        time_signals(scenario, k * dt) computed ahead."""
         ps, cs, ss, as_, div = carry
         q0 = scenario.q0
         t = k * dt
         q_meas, ss = sens.read(ss, ps.qpos, k) if noise is None else sens.read_with(ss, ps.qpos, noise)
-        q_ref = reference_value(scenario.ref, t)
-        dq_ref, ddq_ref = reference_derivatives(scenario.ref, t)
+        q_ref, dq_ref, ddq_ref, dist = time_signals(scenario, t) if signals is None else signals
         tau_cmd, cs, aux = controller.update(params, cs, Obs(t, k, q_meas, q_ref, dq_ref, ddq_ref,
                                                              scenario.ref.ff))
         tau, as_ = act.apply(as_, tau_cmd, ps.qvel)
         cmd_ok = jnp.all(jnp.isfinite(tau_cmd))
         tau = jnp.where(jnp.isfinite(tau), tau, 0.0)
-        dist = disturbance_value(scenario.dist, t)
         new = physics_step(arm, ps, tau + dist, mjx_model)
         bad = ~(cmd_ok & jnp.all(jnp.isfinite(new.qpos)) & jnp.all(jnp.isfinite(new.qvel))
                 & jnp.all(jnp.abs(new.qpos - q0) <= q_bound) & jnp.all(jnp.abs(new.qvel) <= dq_bound))

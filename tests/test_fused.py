@@ -105,6 +105,33 @@ def test_kernel_lowers_to_triton_without_a_gpu(cfg, setup, name):
     assert low.as_text().count("xla.gpu.triton") == 1  # one kernel for the whole loop
 
 
+def test_kernel_records_fields_in_the_interpreter(cfg, setup):
+    """The kernel's per-step stores (the ESO stage's recorded excitation), a batch that
+    does not fill its last block, against the XLA loop of the same body."""
+    arms, sc, _, sensor = setup
+    a = arms["fused"]
+    c = controllers.make("pid", a)
+    p = _batched_gains(cfg, c, a, sc.q0.shape[0])
+    rec = ("q", "q_meas", "tau", "dist")
+    out = {m: jax.jit(fused.make_batched(a, c, 30, sensor=sensor, record=rec, mode=m, block=2))(p, sc)
+           for m in ("xla", "interpret")}
+    for f in rec + ("diverged",):
+        assert out["xla"][f].shape == out["interpret"][f].shape
+        np.testing.assert_array_equal(np.asarray(out["interpret"][f]), np.asarray(out["xla"][f]), err_msg=f)
+    assert np.max(np.abs(np.asarray(out["xla"]["tau"]))) > 0  # the law acts: not a trace of zeros
+
+
+def test_kernel_moves_its_data_in_few_accesses():
+    """Triton's coalescing pass costs (memory accesses) x (kernel size)^2 to compile, so
+    values travel in chunks: 300 inputs take ceil(300 / CHUNK) loads, not 300."""
+    assert fused._chunks(300) == (fused.CHUNK, -(-300 // fused.CHUNK))
+    assert fused._chunks(6) == (8, 1) and fused._chunks(1) == (1, 1) and fused._chunks(0) == (1, 0)
+    x = jnp.arange(32.0).reshape(4, 8)
+    cols = fused._split_cols(x, 8)
+    np.testing.assert_array_equal(np.stack(cols, 1), x)
+    np.testing.assert_array_equal(fused._join_cols(cols), x)
+
+
 def test_network_actuator_in_the_fused_loop(cfg, setup):
     """The twin's actuation MLP (Sec. 3.2) scalarizes too: its weights fold in as constants."""
     from drsmc_jax import actuation_net as an

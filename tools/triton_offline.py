@@ -1,0 +1,130 @@
+"""The fused kernel's GPU build on a host with no GPU: Triton compile time, registers,
+spills and the main loop's instruction mix, for sm_90 (H100/H200).
+
+    python tools/triton_offline.py --controllers pid,drsmc [--batch 1600] [--chunk 256]
+
+Needs, besides the project: the CUDA plugin of the installed jaxlib on PYTHONPATH
+(pip install --no-deps --target DIR jax-cuda12-plugin==V jax-cuda12-pjrt==V, V =
+jaxlib's version; it registers Triton's compiler with no GPU present) and, for the
+register and instruction figures, ptxas (pip nvidia-cuda-nvcc-cu12) and nvdisasm (pip
+nvidia-cuda-nvdisasm), found on PATH or given with --ptxas / --nvdisasm. Run with
+JAX_SKIP_CUDA_CONSTRAINTS_CHECK=1 (no CUDA runtime here). The compile is the one the
+device's jaxlib runs at lowering; this host is slower than the device's CPU.
+"""
+import argparse
+import collections
+import os
+import re
+import shutil
+import subprocess
+import tempfile
+import time
+
+import drsmc_jax  # noqa: F401  (XLA CPU flag before JAX starts)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _capture_triton():
+    """Route the Pallas lowering through jaxlib's Triton compile (as jaxlib > 0.10.2 does)
+    and keep each kernel's PTX and compile time."""
+    from jax._src.lib import triton
+    from jax._src.pallas.triton import pallas_call_registration as reg
+    jax.devices()  # plugins register their compilers as the backends start
+    if not triton.has_compilation_handler("CUDA"):
+        raise SystemExit("error: no Triton compiler for CUDA: put jax-cuda12-plugin (jaxlib's version) on "
+                         "PYTHONPATH and set JAX_SKIP_CUDA_CONSTRAINTS_CHECK=1")
+    reg.jaxlib_version = (0, 11, 0)  # take the branch that compiles at lowering
+    got = []
+    compile_ = triton.compile
+
+    def timed(platform, module, arch, **kw):
+        t0 = time.perf_counter()
+        r = compile_(platform, module, arch, **kw)
+        got.append((r.asm, time.perf_counter() - t0))
+        return r
+    reg.triton.compile = timed
+    return got
+
+
+def _loop_mix(sass: str):
+    """Instructions of the longest backward branch (the step loop) by opcode."""
+    ins, labels = [], {}
+    for line in sass.splitlines():
+        m = re.match(r"\s*(\.L_x_\d+):", line)
+        if m:
+            labels[m.group(1)] = len(ins)
+            continue
+        m = re.match(r"\s*/\*[0-9a-f]{4,}\*/\s+(.*?);", line)
+        if m:
+            ins.append(m.group(1))
+    best = (0, 0, 0)
+    for i, s in enumerate(ins):
+        m = re.search(r"BRA\s+`?\(?(\.L_x_\d+)", s)
+        if m and labels.get(m.group(1), i) < i and i - labels[m.group(1)] > best[0]:
+            best = (i - labels[m.group(1)], labels[m.group(1)], i)
+    ops = collections.Counter(re.sub(r"^@!?U?P\w+\s+", "", s).split()[0].split(".")[0]
+                              for s in ins[best[1]:best[2] + 1])
+    return len(ins), best[0], ops
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--controllers", default="pid,drsmc")
+    ap.add_argument("--batch", type=int, default=1600)
+    ap.add_argument("--horizon", type=int, default=2000)
+    ap.add_argument("--block", type=int, default=None)
+    ap.add_argument("--chunk", type=int, default=None, help="values per memory access (fused.CHUNK)")
+    ap.add_argument("--ptxas", default=shutil.which("ptxas"))
+    ap.add_argument("--nvdisasm", default=shutil.which("nvdisasm"))
+    ap.add_argument("--keep", default=None, help="folder to keep the PTX and SASS in")
+    args = ap.parse_args()
+    got = _capture_triton()
+    from drsmc_jax import config as cfglib, controllers, fused, objectives, tune
+    from drsmc_jax.plant import resolve_backend
+    if args.chunk:
+        fused.CHUNK = args.chunk
+    cfg = cfglib.load_config()
+    arm0 = cfglib.arm_from_config(cfg)
+    st = tune.settings_from_config(cfg)
+    B, T = args.batch, args.horizon
+    sc = tune.sample_scenarios(jax.random.PRNGKey(0), B, arm0, cfglib.q0_from_config(cfg, arm0), st.train, T * arm0.dt)
+    red = objectives.law_reducer(arm0.dt, T, st.law_w, u_scale=np.asarray(arm0.rated_torque))
+    arm = resolve_backend(arm0, "fused")
+    out = args.keep or tempfile.mkdtemp()
+    os.makedirs(out, exist_ok=True)
+    print(f"sm_90, batch {B}, horizon {T}, block {args.block or 'default'}, chunk {fused.CHUNK}, jax {jax.__version__}")
+    for name in args.controllers.split(","):
+        c = controllers.make(name, arm)
+        p = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), cfglib.default_gains(cfg, c, arm.nj, arm))
+        run = jax.jit(fused.make_batched(arm, c, T, sensor=cfglib.sensor_from_config(cfg), reducer=red,
+                                         mode="pallas", block=args.block))
+        del got[:]
+        t0 = time.perf_counter()
+        run.trace(p, sc).lower(lowering_platforms=("cuda",))
+        lower = time.perf_counter() - t0
+        (ptx, sec), = got
+        print(f"{name:<6} lowering {lower:6.1f} s, of which Triton -> PTX {sec:6.1f} s; PTX {len(ptx):,} chars")
+        ptx_path = os.path.join(out, f"{name}.ptx")
+        open(ptx_path, "w").write(ptx)
+        if not args.ptxas:
+            continue
+        cubin = os.path.join(out, f"{name}.cubin")
+        arch = re.search(r"\.target\s+(sm_\w+)", ptx).group(1)
+        r = subprocess.run([args.ptxas, f"-arch={arch}", "-v", ptx_path, "-o", cubin], capture_output=True, text=True)
+        info = " ".join(r.stderr.split())
+        regs = re.search(r"Used (\d+) registers", info)
+        spill = re.search(r"(\d+) bytes spill stores, (\d+) bytes spill loads", info)
+        print(f"{name:<6} ptxas: {regs.group(1) if regs else '?'} registers, spill stores/loads "
+              f"{spill.group(1) if spill else '?'}/{spill.group(2) if spill else '?'} bytes")
+        if args.nvdisasm:
+            sass = subprocess.run([args.nvdisasm, cubin], capture_output=True, text=True).stdout
+            n, body, ops = _loop_mix(sass)
+            top = ", ".join(f"{k} {v}" for k, v in ops.most_common(8))
+            print(f"{name:<6} SASS: {n:,} instructions, step loop {body:,} (static, cold paths included): "
+                  f"local loads {ops['LDL']}, local stores {ops['STL']}, global loads {ops['LDG']}; {top}")
+
+
+if __name__ == "__main__":
+    main()
