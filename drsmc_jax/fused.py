@@ -79,10 +79,15 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
     x_kinds = [(x.shape[2:], x.dtype) for x in x_leaves]
     n_c = sum(int(np.prod(s)) for s, _ in c_kinds)
 
+    # the kernel contracts multiply-adds (the interpreter as a * b + c: the same numbers as
+    # the XLA loop, through the same code path)
+    fma = {"pallas": _fma_ptx, "interpret": lambda a, b, c: a * b + c}.get(mode)
+
     def one_step(fixed_objs, c_vecs, x_vecs, k, batch_shape):
         kk = scalarize.pack([k], ())
-        outs = scalarize.evaluate(closed.jaxpr, closed.consts,
-                                  fixed_objs + _objs(c_vecs, c_kinds) + _objs(x_vecs, x_kinds) + [kk])
+        with scalarize.contracting(fma):
+            outs = scalarize.evaluate(closed.jaxpr, closed.consts,
+                                      fixed_objs + _objs(c_vecs, c_kinds) + _objs(x_vecs, x_kinds) + [kk])
         vecs = []
         for o, (_, d) in zip(outs, c_kinds + y_kinds):
             vecs += scalarize.vectors(o, batch_shape, d)
@@ -119,6 +124,18 @@ def _used_signals(body, args) -> list:
     _, used = pe.dce_jaxpr(closed.jaxpr, [True] * len(closed.jaxpr.outvars))
     n_before = len(jax.tree_util.tree_leaves(absf)) + len(jax.tree_util.tree_leaves(absx[0]))
     return list(used[n_before:n_before + len(jax.tree_util.tree_leaves(sig))])
+
+
+def _fma_ptx(a, b, c):
+    """a * b + c rounded once (PTX fma.rn), elementwise over a kernel's (block,) vectors."""
+    from jax.experimental.pallas import triton as plgpu
+    kind = {"float32": ("f32", "f"), "float64": ("f64", "d")}.get(jnp.dtype(a.dtype).name)
+    if kind is None:
+        return a * b + c
+    ty, reg = kind
+    return plgpu.elementwise_inline_asm(f"fma.rn.{ty} $0, $1, $2, $3;", args=[a, b, c],
+                                        constraints=",".join([f"={reg}"] + [reg] * 3), pack=1,
+                                        result_shape_dtypes=[jax.ShapeDtypeStruct(a.shape, a.dtype)])[0]
 
 
 def _objs(vecs, kinds) -> list:

@@ -18,6 +18,8 @@ vmapped `lax.scan`.
 """
 from __future__ import annotations
 
+import contextlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -37,6 +39,47 @@ _REDUCE = {"reduce_sum": "add", "reduce_max": "max", "reduce_min": "min", "reduc
            "reduce_or": "or", "reduce_prod": "mul"}
 _CALLS = {"pjit", "jit", "closed_call", "core_call", "remat", "checkpoint", "custom_jvp_call",
           "custom_vjp_call", "custom_vjp_call_jaxpr"}
+
+
+class _Contract:
+    """Multiply-add contraction (see `contracting`): fma(a, b, c) or None, and the
+    products made so far, by id, to find `a * b` when it reaches an add."""
+    fma = None
+    products: dict = {}
+
+
+@contextlib.contextmanager
+def contracting(fma):
+    """Within this block, an add or subtract of a vector product `a * b` made here
+    becomes fma(a, b, c): one rounding and one instruction where the target has FMA
+    (Triton keeps multiply and add apart, as `mul.rn` / `add.rn`). The product, if
+    nothing else reads it, is dead code for the compiler."""
+    old = _Contract.fma, _Contract.products
+    _Contract.fma, _Contract.products = fma, {}
+    try:
+        yield
+    finally:
+        _Contract.fma, _Contract.products = old
+
+
+def _contract(name, elems, shape, dtype):
+    if _Contract.fma is None or name not in ("add", "sub") or not jnp.issubdtype(dtype, jnp.floating):
+        return None
+
+    def product(x):
+        hit = None if is_const(x) else _Contract.products.get(id(x))
+        return hit[1:] if hit is not None and hit[0] is x else None
+
+    def vec(x):
+        return jnp.broadcast_to(jnp.asarray(x, dtype), shape) if is_const(x) or np.shape(x) != shape else x
+
+    x, y = elems
+    px, py = product(x), product(y)
+    if px is not None:
+        return _Contract.fma(*px, vec(y) if name == "add" else -vec(y))
+    if py is not None:
+        return _Contract.fma(py[0] if name == "add" else -py[0], py[1], vec(x))
+    return None
 
 
 def is_const(x) -> bool:
@@ -112,12 +155,18 @@ def _bind_elementwise(prim, avals_in, aval_out, elems, params):
     elif name == "div" and is_const(elems[1]) and elems[1] == 1:
         return elems[0]
     shape = np.broadcast_shapes(*(np.shape(e) for e in elems))
+    fused = _contract(name, elems, shape, aval_out.dtype)
+    if fused is not None:
+        return fused
     args = []
     for e, a in zip(elems, avals_in):
         if is_const(e) or np.shape(e) != shape:
             e = jnp.broadcast_to(jnp.asarray(e, a.dtype), shape)
         args.append(e)
-    return prim.bind(*args, **params)
+    out = prim.bind(*args, **params)
+    if name == "mul" and _Contract.fma is not None:
+        _Contract.products[id(out)] = (out, args[0], args[1])
+    return out
 
 
 def _map(fn, *arrs):

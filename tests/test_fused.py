@@ -224,3 +224,30 @@ def test_scalarize_matches_jax_on_its_primitives(rng):
     with pytest.raises(NotImplementedError, match="primitive"):
         bad = jax.make_jaxpr(lambda x: jnp.sort(x))(xs[0])
         scalarize.evaluate(bad.jaxpr, bad.consts, [scalarize.split_batch(jnp.asarray(xs))])
+
+
+def test_scalarize_contracts_multiply_adds(rng):
+    """Inside `contracting`, a*b + c, c - a*b and a dot's sums become fma calls; the
+    values are unchanged (here fma is a*b + c itself) and plain code is untouched."""
+    calls = []
+
+    def fma(a, b, c):
+        calls.append(1)
+        return a * b + c
+
+    def f(x, y):
+        return x[0] * y[0] + x[1], x[2] - x[0] * y[1], x @ y, x[0] * y[0] + 1.0, x[1] / y[1]
+
+    B = 4
+    xs, ys = rng.normal(size=(B, 3)), rng.normal(size=(B, 3))
+    closed = jax.make_jaxpr(f)(xs[0], ys[0])
+    args = [scalarize.split_batch(jnp.asarray(xs)), scalarize.split_batch(jnp.asarray(ys))]
+    with scalarize.contracting(fma):
+        outs = scalarize.evaluate(closed.jaxpr, closed.consts, args)
+    assert len(calls) == 1 + 1 + 2 + 1  # one each, the dot's two adds, the constant add
+    want = jax.vmap(f)(xs, ys)
+    for o, w in zip(outs, want):
+        np.testing.assert_allclose(np.asarray(scalarize.vectors(o, (B,), w.dtype)[0]), np.asarray(w), rtol=1e-14)
+    calls.clear()
+    scalarize.evaluate(closed.jaxpr, closed.consts, args)
+    assert not calls  # outside the block nothing contracts
