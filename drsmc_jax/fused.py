@@ -204,6 +204,9 @@ def _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds
         x = x.reshape(x.shape[:lead + 1] + (-1,)).astype(_storage(x.dtype))
         return jnp.pad(x, [(0, 0)] * lead + [(0, Bp - B), (0, 0)], mode="edge")
 
+    def unstore(v, dtype):  # bools travel as int32
+        return v != 0 if jnp.dtype(dtype) == jnp.bool_ else v
+
     def layout(kinds):  # -> ([(dtype, col)] per element, {dtype: (width, n chunks)})
         cols, slots = {}, []
         for s, d in kinds:
@@ -217,7 +220,8 @@ def _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds
         groups = {}
         for x in leaves:
             c = columns(x, lead)
-            groups.setdefault(c.dtype, []).append(c)
+            if c.shape[-1]:  # an empty leaf has no columns (nor, alone, a dtype in `shape`)
+                groups.setdefault(c.dtype, []).append(c)
         out = {}
         for d, g in groups.items():
             a = jnp.concatenate(g, axis=-1)
@@ -235,8 +239,8 @@ def _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds
     in_keys, x_keys, c_keys, y_keys = list(in_arr), list(x_arr), list(c_shape), list(y_shape)
     kind_of = lambda kinds: [d for s, d in kinds for _ in range(int(np.prod(s)))]
     dtypes_in, dtypes_x = kind_of(in_kinds), kind_of(x_kinds)
-    n_fixed = sum(int(np.prod(x.shape[1:])) for x in fixed_leaves)
     fixed_kinds = in_kinds[:len(fixed_leaves)]
+    n_fixed = len(kind_of(fixed_kinds))
 
     def read(refs, shape, slots, dtypes, b0, k=None):
         cols = {}
@@ -245,8 +249,7 @@ def _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds
             for c in range(n):
                 idx = (pl.ds(b0, block), pl.ds(c * w, w))
                 cols[d] += _split_cols(refs[d][idx if k is None else (k,) + idx], w)
-        return [cols[st][col] != 0 if jnp.dtype(d) == jnp.bool_ else cols[st][col]
-                for (st, col), d in zip(slots, dtypes)]
+        return [unstore(cols[st][col], d) for (st, col), d in zip(slots, dtypes)]
 
     def write(refs, shape, slots, vecs, b0, k=None):
         cols = {d: [None] * (w * n) for d, (w, n) in shape.items()}
@@ -290,9 +293,6 @@ def _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds
         *[in_arr[d] for d in in_keys], *[x_arr[d] for d in x_keys])
     c_out = dict(zip(c_keys, outs[:len(c_keys)]))
     y_out = dict(zip(y_keys, outs[len(c_keys):]))
-
-    def unstore(v, dtype):
-        return v != 0 if jnp.dtype(dtype) == jnp.bool_ else v
 
     c_vecs = [unstore(c_out[st][:B, col], d) for (st, col), d in zip(c_slots, kind_of(c_kinds))]
     ys, i = [], 0

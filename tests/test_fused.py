@@ -251,3 +251,17 @@ def test_scalarize_contracts_multiply_adds(rng):
     calls.clear()
     scalarize.evaluate(closed.jaxpr, closed.consts, args)
     assert not calls  # outside the block nothing contracts
+
+
+def test_kernel_takes_empty_leaves():
+    """A leaf with no elements (alone in its dtype) has no columns to move."""
+    B, T = 3, 4
+    fixed = (jnp.arange(2.0 * B).reshape(B, 2), jnp.zeros((B, 0), jnp.int32))
+    carry = jnp.ones((B, 2))
+
+    def body(f, c, x, k):
+        return c + f[0] * k, None
+
+    out = {m: fused.scan(body, fixed, carry, None, T, mode=m, block=2)[0] for m in ("xla", "interpret")}
+    np.testing.assert_array_equal(np.asarray(out["interpret"]), np.asarray(out["xla"]))
+    np.testing.assert_allclose(np.asarray(out["xla"]), 1.0 + np.asarray(fixed[0]) * (T * (T - 1) / 2))
