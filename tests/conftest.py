@@ -33,6 +33,8 @@ def pid_gains(cfg, pid, arm):
     return cfglib.default_gains(cfg, pid, arm.nj, arm)
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture
 def rng():
+    # one fresh generator per test: its draws do not depend on which tests ran
+    # before it in the same process (pytest-xdist splits the suite by file)
     return np.random.default_rng(1234)
