@@ -8,8 +8,10 @@ Needs, besides the project: the CUDA plugin of the installed jaxlib on PYTHONPAT
 jaxlib's version; it registers Triton's compiler with no GPU present) and, for the
 register and instruction figures, ptxas (pip nvidia-cuda-nvcc-cu12) and nvdisasm (pip
 nvidia-cuda-nvdisasm), found on PATH or given with --ptxas / --nvdisasm. Run with
-JAX_SKIP_CUDA_CONSTRAINTS_CHECK=1 (no CUDA runtime here). The compile is the one the
-device's jaxlib runs at lowering; this host is slower than the device's CPU.
+JAX_SKIP_CUDA_CONSTRAINTS_CHECK=1 (no CUDA runtime here). A proxy for the device's
+build: there (jax 0.11.2) the lowering only serializes the Triton module and XLA's GPU
+compiler runs its own Triton at compile time; the passes are Triton's in both, their
+versions may differ. This host is also slower than the device's CPU.
 """
 import argparse
 import collections
@@ -35,7 +37,7 @@ def _capture_triton():
     if not triton.has_compilation_handler("CUDA"):
         raise SystemExit("error: no Triton compiler for CUDA: put jax-cuda12-plugin (jaxlib's version) on "
                          "PYTHONPATH and set JAX_SKIP_CUDA_CONSTRAINTS_CHECK=1")
-    reg.jaxlib_version = (0, 11, 0)  # take the branch that compiles at lowering
+    reg.jaxlib_version = (0, 11, 0)  # jax 0.10.2's branch that compiles at lowering
     got = []
     compile_ = triton.compile
 
