@@ -2,6 +2,9 @@
 divergence flags and the wall time of each, side by side in one process.
 
     python tools/fused_check.py [--controllers pid,ladrc,smc,drsmc] [--batch 1600] [--horizon 2000]
+                                [--blocks 32,64]
+
+--blocks also times the kernel at each block size (rollouts per program).
 """
 import argparse
 import time
@@ -22,6 +25,7 @@ def main():
     ap.add_argument("--batch", type=int, default=1600)
     ap.add_argument("--horizon", type=int, default=2000)
     ap.add_argument("--mode", default="auto", help="fused loop mode (auto, xla, pallas, interpret)")
+    ap.add_argument("--blocks", default="", help="block sizes to time the fused loop at (default: its own)")
     args = ap.parse_args()
     cfg = cfglib.load_config()
     arm0 = cfglib.arm_from_config(cfg)
@@ -45,6 +49,9 @@ def main():
                     name, resolve_backend(arm0, "mjx")), T, sensor=sensor, reducer=red))),
                 "fused scan": jax.jit(jax.vmap(loop.make_rollout(arm, ctrl, T, sensor=sensor, reducer=red))),
                 "fused loop": jax.jit(fused.make_batched(arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode))}
+        for blk in [int(b) for b in args.blocks.split(",") if b]:
+            runs[f"fused loop block {blk}"] = jax.jit(fused.make_batched(
+                arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, block=blk))
         out = {}
         for tag, f in runs.items():
             t0 = time.perf_counter()
@@ -57,7 +64,7 @@ def main():
             print(f"{name:<6} {tag:<11} compile+run {first:7.1f} s, run {sec:8.4f} s = {B * T / sec:14,.0f} steps/s "
                   f"({sec / T * 1e6:8.2f} us/step), diverged {int(np.sum(np.asarray(r[1])))}", flush=True)
         ref = np.asarray(out["fused scan"][0][0])
-        for tag in ("mjx scan", "fused loop"):
+        for tag in [t for t in runs if t != "fused scan"]:
             J = np.asarray(out[tag][0][0])
             ok = np.isfinite(ref) & np.isfinite(J)
             rel = np.max(np.abs(J - ref)[ok] / np.maximum(np.abs(ref[ok]), 1e-12)) if ok.any() else float("nan")
