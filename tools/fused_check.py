@@ -52,7 +52,7 @@ def main():
         for blk in [int(b) for b in args.blocks.split(",") if b]:
             runs[f"fused loop block {blk}"] = jax.jit(fused.make_batched(
                 arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, block=blk))
-        out = {}
+        out, w = {}, max(map(len, runs))
         for tag, f in runs.items():
             t0 = time.perf_counter()
             r = jax.block_until_ready(f(params, sc))
@@ -61,7 +61,7 @@ def main():
             r = jax.block_until_ready(f(params, sc))
             sec = time.perf_counter() - t0
             out[tag] = r
-            print(f"{name:<6} {tag:<11} compile+run {first:7.1f} s, run {sec:8.4f} s = {B * T / sec:14,.0f} steps/s "
+            print(f"{name:<6} {tag:<{w}} compile+run {first:7.1f} s, run {sec:8.4f} s = {B * T / sec:14,.0f} steps/s "
                   f"({sec / T * 1e6:8.2f} us/step), diverged {int(np.sum(np.asarray(r[1])))}", flush=True)
         ref = np.asarray(out["fused scan"][0][0])
         for tag in [t for t in runs if t != "fused scan"]:
