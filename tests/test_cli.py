@@ -80,3 +80,12 @@ def test_compare_all_four_track_the_square_wave(tmp_path, capsys):
     js = json.loads((tmp_path / "compare_square_default.json").read_text())
     assert set(js["paper"]) == set(js["raw"]) == {"pid", "ladrc", "smc", "drsmc"}
     assert js["units"]["settling_time"] == "s"
+
+
+def test_gains_files_of_two_tuning_runs_get_distinct_output_names(tmp_path):
+    # every tuning run writes <out>/<controller>.json, so the stem alone would collide
+    a, b = tmp_path / "seed0" / "drsmc.json", tmp_path / "seed1" / "drsmc.json"
+    assert simulate._origin(a) == "seed0-drsmc"
+    assert simulate._origin(b) == "seed1-drsmc"
+    assert simulate._origin(tmp_path / "my gains" / "x.json") == "my_gains-x"
+    assert simulate._origin(None) == "default"

@@ -67,11 +67,17 @@ def _units(m: dict) -> dict:
 
 
 def _origin(path) -> str:
-    """The gains' origin for titles and file names: 'default' (the config) or the file's stem."""
+    """The gains' origin for titles and file names: 'default' (the config), or the file's
+    folder and stem, since every tuning run writes <out>/<controller>.json."""
     if path is None:
         return "default"
-    stem = pathlib.Path(path).stem if pathlib.Path(path).suffix == ".json" else pathlib.Path(path).name
-    return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in stem) or "gains"
+    p = pathlib.Path(path).resolve()
+    stem = p.stem if p.suffix == ".json" else p.name
+    return _safe(f"{p.parent.name}-{stem}" if p.parent.name else stem)
+
+
+def _safe(name: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name) or "gains"
 
 
 def _provenance(run: dict, arm, controller, gains) -> dict:
@@ -131,7 +137,7 @@ def compare(cfg, arm, scenario_name: str, *, out, gains_dir=None, seed: int = 0,
     print("\n\n".join(evaluate.format_compare_table(per[c], c) for c in evaluate.CONVENTIONS))
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    origin = "default" if not gains_dir else _origin(pathlib.Path(gains_dir).resolve().name + "-dir")
+    origin = "default" if not gains_dir else _safe(pathlib.Path(gains_dir).resolve().name + "-dir")
     png = out / f"compare_{scenario_name}_{origin}.png"
     src = "config defaults" if not gains_dir else f"gains from {gains_dir} ({', '.join(sources.values())})"
     plots.plot_compare(png, traces, arm.dt, arm.joint_names,
