@@ -289,6 +289,30 @@ def test_guard_never_returns_worse_than_the_start_on_any_joint():
     assert g.label == "start" and np.all(g.J_kept <= g.J_start)
 
 
+def test_guard_scenarios_refuse_a_set_better_on_the_draws_but_worse_on_a_named_scenario():
+    start = _GuardP(_GuardLaw(jnp.array([1.0, 1.0, 1.0]), jnp.array([5.0, 5.0, 5.0])))
+    tuned = _GuardP(_GuardLaw(jnp.array([2.0, 2.0, 2.0]), jnp.array([5.0, 5.0, 5.0])))
+
+    def evaluate(p):  # the validation draws: beta1 = 2 helps every joint
+        return np.where(np.asarray(p.law.beta1) == 2.0, 0.5, 1.0)
+
+    def checks(p):  # (P, C=2, nj): on the second named scenario beta1 = 2 hurts joint 2
+        b = np.asarray(p.law.beta1)
+        second = np.where(b == 2.0, 0.9, 1.0)
+        second[:, 1] = np.where(b[:, 1] == 2.0, 1.5, 1.0)
+        return np.stack([np.where(b == 2.0, 0.8, 1.0), second], 1)
+
+    assert tune.guard(evaluate, start, {"tuned": tuned}).label == "tuned"  # without checks: kept whole
+    g = tune.guard(evaluate, start, {"tuned": tuned}, ("beta1",), checks=checks)
+    np.testing.assert_allclose(g.params.law.beta1, [2.0, 1.0, 2.0])  # the mix leaves joint 2 at the start
+    assert "joints [1, 3]" in g.label
+    assert np.all(g.checks[g.label] <= g.checks["start"]) and g.checks["start"].shape == (2, 3)
+    g = tune.guard(evaluate, start, {"tuned": tuned}, checks=checks)  # no mixing: the start
+    assert g.label == "start"
+    with pytest.raises(cfglib.ConfigError, match="'tune.guard_scenarios' names unknown scenario 'nope'"):
+        tune.settings_from_config(cfglib.load_config(overrides=['tune.guard_scenarios=["square", "nope"]']))
+
+
 def test_boundary_layer_bound_makes_chattering_laws_infeasible(arm):
     cfg = cfglib.load_config(overrides=TINY)
     s = tune.settings_from_config(cfg)

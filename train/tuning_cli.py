@@ -91,6 +91,13 @@ def write_result(out, tag: str, controller: str, label: str, arm, cfg, settings,
     print(f"closed-loop guard, J_e ({settings.law_w.errors} errors) on {settings.n_val_scenarios} validation "
           f"scenarios: kept the {g.label}")
     print(summary_table(arm.joint_names, g.J_start, g.J_kept, "J_e"))
+    checks = {}
+    if g.checks is not None:
+        c0, c1 = g.checks["start"], g.checks[g.label]
+        checks = {n: {"start_per_joint": c0[i].tolist(), "tuned_per_joint": c1[i].tolist()}
+                  for i, n in enumerate(settings.guard_scenarios)}
+        print("guard scenarios, J_e mean over joints (no joint of any may be worse): " + ", ".join(
+            f"{n} {np.mean(c0[i]):.5g} -> {np.mean(c1[i]):.5g}" for i, n in enumerate(settings.guard_scenarios)))
     meta = {"config": cfg, "seed": settings.seed, "stage": tag, "generations": settings.ga.generations,
             "population": settings.ga.population, "seconds": res.seconds, "evals_per_s": res.evals_per_s,
             "tuned_fields": list(stage.space.names), **(extra_meta or {})}
@@ -98,7 +105,8 @@ def write_result(out, tag: str, controller: str, label: str, arm, cfg, settings,
                  "history_best": res.history.tolist(), "refinement": r.refinement,
                  "closed_loop": {"name": "J_e", "errors": settings.law_w.errors, "kept": g.label,
                                  "start_per_joint": g.J_start.tolist(), "tuned_per_joint": g.J_kept.tolist(),
-                                 "candidates": {k: v.tolist() for k, v in g.table.items()}}}
+                                 "candidates": {k: v.tolist() for k, v in g.table.items()},
+                                 "guard_scenarios": checks}}
     path = save_gains(pathlib.Path(out) / f"{tag}.json", ctrl, tuned, arm.joint_names, objective=objective,
                       meta=meta)
     print(f"wrote {path}")

@@ -13,7 +13,7 @@ from typing import Callable, NamedTuple
 import jax
 import numpy as np
 
-from drsmc_jax import controllers
+from drsmc_jax import controllers, objectives
 from drsmc_jax.controllers import base as cbase
 from drsmc_jax.tune.gradient import refine
 from drsmc_jax.tune.search import GAResult, flatten, run_search
@@ -60,16 +60,45 @@ def closed_loop_evaluate(arm, cfg: dict, settings: TuneSettings, stage: Stage, c
     return law_stage(arm, cfg, controller, settings, stage.base, actuator=actuator, sharding=sharding).evaluate
 
 
+def named_checks(arm, cfg: dict, settings: TuneSettings, controller: str, actuator=None):
+    """J_e on each of settings.guard_scenarios, at its own horizon and noise seed 0 as
+    train.simulate runs it: params with (P, nj) leaves -> (P, C, nj), inf where diverged;
+    None when there are none."""
+    if not settings.guard_scenarios:
+        return None
+    from drsmc_jax.config import scenario_from_config, sensor_from_config
+    from drsmc_jax.loop import make_rollout
+    ctrl = controllers.make(controller, arm)
+    runs = []
+    for name in settings.guard_scenarios:
+        sc, H = scenario_from_config(cfg, name, arm, jax.random.PRNGKey(0))
+        red = objectives.law_reducer(arm.dt, H, settings.law_w, u_scale=np.asarray(arm.rated_torque))
+        run = make_rollout(arm, ctrl, H, sensor=sensor_from_config(cfg), reducer=red, actuator=actuator,
+                           unroll=settings.unroll)
+        runs.append((jax.jit(jax.vmap(run, in_axes=(0, None))), sc))
+
+    def checks(params):
+        out = []
+        for f, sc in runs:
+            (J, _), div = f(params, sc)
+            J = np.asarray(J)
+            out.append(np.where(np.asarray(div)[:, None] | ~np.isfinite(J), np.inf, J))
+        return np.stack(out, 1)
+    return checks
+
+
 def _one(params):
     return jax.tree_util.tree_map(lambda v: np.asarray(v)[None], params)
 
 
 def tune(stage: Stage, settings: TuneSettings, *, start, nj: int, closed_loop: Callable | None = None,
          checkpoint: pathlib.Path | None = None, resume: bool = False, sharding=None, progress: bool = True,
-         fingerprint_extra: str = "", provenance: dict | None = None, stop_after: int | None = None) -> TuneResult:
+         fingerprint_extra: str = "", provenance: dict | None = None, stop_after: int | None = None,
+         checks: Callable | None = None) -> TuneResult:
     """Search `stage` from `start` (settings.optimizer), pick on the validation draw, refine
     (settings.refine_steps), then guard: score the start and every candidate in closed loop
-    (`closed_loop`, default stage.evaluate) and keep the best that is no worse on any joint."""
+    (`closed_loop`, default stage.evaluate) and keep the best that is no worse on any joint
+    (and, with `checks`, on any joint of any named scenario: named_checks)."""
     seed = encode(stage.space, start)
     res = run_search(stage, settings, nj=nj, seeds=[seed], ckpt=checkpoint, resume=resume, progress=progress,
                      fingerprint_extra=fingerprint_extra, stop_after=stop_after, sharding=sharding,
@@ -86,7 +115,7 @@ def tune(stage: Stage, settings: TuneSettings, *, start, nj: int, closed_loop: C
                    "steps": settings.refine_steps}
         candidates[f"{next(iter(candidates))} + gradient refinement"] = stage_params(stage, g2)
     evaluate = closed_loop or stage.evaluate
-    g = guard(evaluate, start, candidates, mix_fields=stage.space.names)
+    g = guard(evaluate, start, candidates, mix_fields=stage.space.names, checks=checks)
     if evaluate is stage.evaluate:
         J0, J1 = g.J_start, g.J_kept
     else:
@@ -101,11 +130,14 @@ def checkpoint_path(checkpoint_dir, tag: str) -> pathlib.Path | None:
 
 def tune_stage(arm, cfg: dict, controller: str, stage: Stage, settings: TuneSettings, tag: str, start, *,
                actuator=None, actuator_id: str = "", checkpoint_dir=None, resume: bool = False, sharding=None,
-               progress: bool = True, stop_after: int | None = None) -> TuneResult:
+               progress: bool = True, stop_after: int | None = None, checks="auto") -> TuneResult:
     """`tune` with what every tuning command shares: the guard in closed loop under J_e
-    (closed_loop_evaluate, with `actuator`), the checkpoint at checkpoint_path(checkpoint_dir,
-    tag), and a fingerprint of the tag, the controller and run_provenance."""
-    return tune(stage, settings, start=start, nj=arm.nj,
+    (closed_loop_evaluate, with `actuator`) and on [tune] guard_scenarios (named_checks, built
+    here unless given), the checkpoint at checkpoint_path(checkpoint_dir, tag), and a
+    fingerprint of the tag, the controller and run_provenance."""
+    if checks == "auto":
+        checks = named_checks(arm, cfg, settings, controller, actuator)
+    return tune(stage, settings, start=start, nj=arm.nj, checks=checks,
                 closed_loop=closed_loop_evaluate(arm, cfg, settings, stage, controller, actuator, sharding),
                 checkpoint=checkpoint_path(checkpoint_dir, tag), resume=resume, sharding=sharding,
                 progress=progress, fingerprint_extra=f"{tag}:{controller}",
@@ -143,6 +175,7 @@ def pipeline(arm, cfg: dict, controller: str, settings: TuneSettings, *, start=N
     plan.append((controller, fine, lambda b: law_stage(arm, cfg, controller, fine, b, sharding=sharding,
                                                         actuator=actuator, bounds=joint_bounds(cfg, controller),
                                                         table="joint")))
+    checks = named_checks(arm, cfg, settings, controller, actuator)  # compiled once for all stages
     out = {}
     for tag, st_settings, make in plan:
         st = make(base)
@@ -150,7 +183,7 @@ def pipeline(arm, cfg: dict, controller: str, settings: TuneSettings, *, start=N
         # resuming a pipeline continues its stages that have a checkpoint and starts the rest
         r = tune_stage(arm, cfg, controller, st, st_settings, tag, base, actuator=actuator, actuator_id=actuator_id,
                        checkpoint_dir=checkpoint_dir, resume=resume and ckpt is not None and ckpt.is_file(),
-                       sharding=sharding, progress=progress)
+                       sharding=sharding, progress=progress, checks=checks)
         out[tag] = r
         if on_stage is not None:
             on_stage(tag, st, st_settings, r)

@@ -71,23 +71,32 @@ class GuardResult(NamedTuple):
     J_start: np.ndarray  # (nj,) closed-loop J_e of the start on the validation scenarios
     J_kept: np.ndarray  # (nj,) the same for the kept gains
     table: dict  # label -> (nj,) J_e of every candidate scored
+    checks: dict | None = None  # label -> (C, nj) J_e on the named guard scenarios (None: none)
 
 
-def guard(evaluate, start, candidates: dict, mix_fields=None) -> GuardResult:
+def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None) -> GuardResult:
     """Never return worse gains than the start: score the start, every candidate
     and (with `mix_fields`) each candidate's per-joint mix with the start (its
     `mix_fields` taken only on the joints where it helps) in closed loop under
     J_e (`evaluate`: params with (P, nj) leaves -> (P, nj), on the fixed
     validation scenarios). Among those no worse than the start on any joint,
-    the one with the least sum of log J_e; the start itself qualifies."""
+    the one with the least sum of log J_e; the start itself qualifies. With `checks`
+    (params -> (P, C, nj), J_e on named scenarios, each on its own), a set must also be no
+    worse than the start on every joint of each of them, since a mean over random draws
+    answers mostly for its hardest draw (results/tuning_seeds/notes.md)."""
     labels = ["start"] + list(candidates)
     plist = [start] + list(candidates.values())
     J = np.asarray(evaluate(_stack(plist)))
     J = np.where(np.isfinite(J), J, np.inf)
+    C = None if checks is None else np.asarray(checks(_stack(plist)))
+    if C is not None:
+        C = np.where(np.isfinite(C), C, np.inf)
     if mix_fields:
         mixes = {}
-        for lab, p, Jc in zip(labels[1:], plist[1:], J[1:]):
+        for i, (lab, p, Jc) in enumerate(zip(labels[1:], plist[1:], J[1:]), 1):
             keep = Jc <= J[0]
+            if C is not None:
+                keep = keep & np.all(C[i] <= C[0], axis=0)
             if keep.any() and not keep.all():
                 mixes[f"{lab} on joints {(np.flatnonzero(keep) + 1).tolist()}, start elsewhere"] = cbase.replace(
                     start, **{f: jnp.where(keep, jnp.asarray(cbase.get(p, f)), jnp.asarray(cbase.get(start, f)))
@@ -95,9 +104,15 @@ def guard(evaluate, start, candidates: dict, mix_fields=None) -> GuardResult:
         if mixes:
             Jm = np.asarray(evaluate(_stack(list(mixes.values()))))
             J = np.concatenate([J, np.where(np.isfinite(Jm), Jm, np.inf)], 0)
+            if C is not None:
+                Cm = np.asarray(checks(_stack(list(mixes.values()))))
+                C = np.concatenate([C, np.where(np.isfinite(Cm), Cm, np.inf)], 0)
             labels += list(mixes)
             plist += list(mixes.values())
     ok = np.all(J <= J[0] * (1 + 1e-9), axis=1)  # the joints are coupled: every joint must hold
+    if C is not None:
+        ok &= np.all(C <= C[0] * (1 + 1e-9), axis=(1, 2))
     score = np.where(ok, log_score(J), np.inf)
     i = int(np.argmin(score)) if np.any(np.isfinite(score)) else 0
-    return GuardResult(plist[i], labels[i], J[0], J[i], dict(zip(labels, J)))
+    return GuardResult(plist[i], labels[i], J[0], J[i], dict(zip(labels, J)),
+                       None if C is None else dict(zip(labels, C)))

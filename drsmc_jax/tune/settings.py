@@ -66,6 +66,7 @@ class TuneSettings:
     eso_dist_bw_min: tuple  # ((controller, floor of the observer's beta3 / beta2 [rad/s]), ...)
     optimizer: str  # population optimiser: "ga" (the paper's) or "cma" (CMA-ES, drsmc_jax.optim)
     cma_std: float  # CMA-ES initial step size in gene units
+    guard_scenarios: tuple  # config scenarios the guard also requires no worse, each on its own
 
     def eso_floor(self, controller: str) -> float:
         """The observer floor of `controller` (beta3 / beta2, rad/s; 0: none)."""
@@ -99,7 +100,8 @@ def settings_from_config(cfg: dict) -> TuneSettings:
                                            for k, v in t["law_weights"].items()}),
             unroll=int(t["unroll"]), loop=str(t["loop"]), bl_gain_max=float(t["bl_gain_max"]),
             eso_dist_bw_min=tuple((str(k), float(v)) for k, v in t["eso_dist_bw_min"].items()),
-            optimizer=str(t["optimizer"]), cma_std=float(t["cma_std"]))
+            optimizer=str(t["optimizer"]), cma_std=float(t["cma_std"]),
+            guard_scenarios=tuple(str(n) for n in t["guard_scenarios"]))
         objectives.check_errors(s.law_w)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"config [tune]: {exc}") from exc
@@ -118,4 +120,8 @@ def settings_from_config(cfg: dict) -> TuneSettings:
         if k not in ("ladrc", "drsmc") or v < 0:
             raise ConfigError(f"config field 'tune.eso_dist_bw_min.{k}' must name a law with an ESO "
                               f"(ladrc, drsmc) and be >= 0, got {v}")
+    for n in s.guard_scenarios:
+        if n not in cfg["scenario"]:
+            raise ConfigError(f"config field 'tune.guard_scenarios' names unknown scenario {n!r}; "
+                              f"choose from {sorted(cfg['scenario'])}")
     return s
