@@ -154,6 +154,25 @@ def test_tune_controller_small_budget_beats_defaults(tmp_path):
     assert (tmp_path / "pid.json").is_file()
 
 
+def test_named_guard_scenarios_score_the_start_as_simulate_runs_it(tmp_path, arm):
+    from train import tune_controller
+    extra = ['tune.guard_scenarios=["square"]', "scenario.square.horizon_s=0.5"]
+    tune_controller.main(["--controller", "pid", "--out", str(tmp_path), "--no-progress"]
+                         + sum([["--set", s] for s in TINY + extra], []))
+    cl = json.loads((tmp_path / "pid.json").read_text())["objective"]["closed_loop"]
+    sq = cl["guard_scenarios"]["square"]
+    assert np.all(np.array(sq["tuned_per_joint"]) <= np.array(sq["start_per_joint"]) * (1 + 1e-9))
+    # the start's J_e there, from the stored trace of the same scenario (not the in-scan reducer)
+    cfg = cfglib.load_config(overrides=TINY + extra)
+    s = tune.settings_from_config(cfg)
+    ctrl = controllers.make("pid", arm)
+    sc, H = cfglib.scenario_from_config(cfg, "square", arm, jax.random.PRNGKey(0))
+    tr = jax.jit(make_rollout(arm, ctrl, H, sensor=cfglib.sensor_from_config(cfg)))(
+        cfglib.default_gains(cfg, ctrl, arm.nj, arm), sc)
+    J, _ = objectives.law_objective(tr, arm.dt, s.law_w, np.asarray(arm.rated_torque))
+    np.testing.assert_allclose(sq["start_per_joint"], np.asarray(J), rtol=1e-5)
+
+
 def test_diverged_and_infeasible_candidates_score_inf(arm):
     cfg = cfglib.load_config(overrides=TINY)
     s = tune.settings_from_config(cfg)
