@@ -75,15 +75,19 @@ def named_checks(arm, cfg: dict, settings: TuneSettings, controller: str, actuat
         red = objectives.law_reducer(arm.dt, H, settings.law_w, u_scale=np.asarray(arm.rated_torque))
         run = make_rollout(arm, ctrl, H, sensor=sensor_from_config(cfg), reducer=red, actuator=actuator,
                            unroll=settings.unroll)
-        runs.append((jax.jit(jax.vmap(run, in_axes=(0, None))), sc))
+        runs.append((jax.jit(run), sc))
 
     def checks(params):
-        out = []
-        for f, sc in runs:
-            (J, _), div = f(params, sc)
-            J = np.asarray(J)
-            out.append(np.where(np.asarray(div)[:, None] | ~np.isfinite(J), np.inf, J))
-        return np.stack(out, 1)
+        # one set at a time: the guard scores a few sets, then a different number of mixes,
+        # and a batched call would compile each full-horizon rollout once per count
+        P = jax.tree_util.tree_leaves(params)[0].shape[0]
+        out = np.empty((P, len(runs), arm.nj))
+        for i in range(P):
+            p = jax.tree_util.tree_map(lambda v: v[i], params)
+            for c, (f, sc) in enumerate(runs):
+                (J, _), div = f(p, sc)
+                out[i, c] = np.inf if bool(div) else np.asarray(J)
+        return np.where(np.isfinite(out), out, np.inf)
     return checks
 
 
