@@ -11,6 +11,7 @@ from drsmc_jax import config as cfglib
 from drsmc_jax import controllers, eso as eso_lib, ga, objectives, tune
 from drsmc_jax.controllers import base as cbase
 from drsmc_jax.gains import load_gains
+from drsmc_jax.tune.stages import EVAL_BATCH
 from drsmc_jax.loop import make_rollout, stack_scenarios
 
 TINY = ["tune.population=8", "tune.islands=2", "tune.elite=1", "tune.generations=4", "tune.migration_interval=2",
@@ -182,6 +183,15 @@ def test_diverged_and_infeasible_candidates_score_inf(arm):
     params = jax.tree_util.tree_map(lambda *x: jnp.stack(x), good, bad_nan)
     J = np.asarray(st.evaluate(params))
     assert np.all(np.isfinite(J[0])) and np.all(np.isinf(J[1]))
+    # evaluate pads to fixed-size batches (one compile): five sets span two batches, and each
+    # row is what that set scores alone
+    sets = [good, bad_nan, cbase.replace(good, kp=good.law.kp * 2.0), good, cbase.replace(good, kp=good.law.kp * 0.5)]
+    J5 = np.asarray(st.evaluate(jax.tree_util.tree_map(lambda *x: jnp.stack(x), *sets)))
+    assert J5.shape == (5, arm.nj) and EVAL_BATCH < 5
+    for i, p in enumerate(sets):
+        np.testing.assert_allclose(J5[i], np.asarray(st.evaluate(jax.tree_util.tree_map(lambda v: v[None], p)))[0],
+                                   rtol=1e-5)
+    assert not np.allclose(J5[2], J5[0]) and not np.allclose(J5[4], J5[0])
     # unstable ESO gains (Remark 1) and a slow observer (beta3 / beta2 under the floor)
     # are infeasible: the GA's fitness is inf there, without crashing the batch
     est = tune.eso_stage(arm, cfg, "drsmc", s)

@@ -54,6 +54,9 @@ def distribute(score_fn, sharding):
     return jax.jit(f)
 
 
+EVAL_BATCH = 4  # sets per validation call (the guard's start, pick, refined pick, one spare)
+
+
 def _scorers(draw, score, feasible, base, space: ga.Space, settings: TuneSettings, sharding):
     """fitness(genes, key) on n_scenarios drawn from key (inf where `feasible` says no),
     and evaluate(params) on the fixed validation draw: the plain closed-loop score,
@@ -76,7 +79,17 @@ def _scorers(draw, score, feasible, base, space: ga.Space, settings: TuneSetting
         return score_genes(genes, draw_train(key))
 
     def evaluate(params, key=val_key):
-        return score_params(params, draw_val(key))
+        # fixed-size batches: selection, the progress bar and the guard score 1, 2, 3 or 25
+        # sets, and each new count recompiled the validation rollout (~23 s on a 2-core CPU,
+        # against ~0.02 s to run one set)
+        P = jax.tree_util.tree_leaves(params)[0].shape[0]
+        n = -(-P // EVAL_BATCH) * EVAL_BATCH
+        padded = jax.tree_util.tree_map(
+            lambda v: jnp.concatenate([jnp.asarray(v), jnp.repeat(jnp.asarray(v)[-1:], n - P, 0)]), params)
+        d = draw_val(key)
+        out = [score_params(jax.tree_util.tree_map(lambda v: v[i:i + EVAL_BATCH], padded), d)
+               for i in range(0, n, EVAL_BATCH)]
+        return jnp.concatenate(out)[:P]
 
     return fitness, evaluate
 
