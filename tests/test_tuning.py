@@ -148,30 +148,41 @@ def test_tune_eso_small_budget_beats_defaults_and_resumes(tmp_path, capsys):
 
 def test_tune_controller_small_budget_beats_defaults(tmp_path):
     from train import tune_controller
+    # the validation-draw guard and the search alone: a 0.5 s, 4-generation pick is (rightly)
+    # refused on the full-horizon named scenarios, whose guard has its own tests below
     r = tune_controller.main(["--controller", "pid", "--out", str(tmp_path), "--no-progress"]
-                             + sum([["--set", s] for s in TINY], []))
+                             + sum([["--set", s] for s in TINY + ["tune.guard_scenarios=[]"]], []))
     assert np.all(r["J_tuned"] <= r["J_default"] * (1 + 1e-9))  # the guard
     assert np.mean(r["J_tuned"]) < np.mean(r["J_default"])  # and the GA found something
     assert (tmp_path / "pid.json").is_file()
 
 
 def test_named_guard_scenarios_score_the_start_as_simulate_runs_it(tmp_path, arm):
-    from train import tune_controller
-    extra = ['tune.guard_scenarios=["square"]', "scenario.square.horizon_s=0.5"]
-    tune_controller.main(["--controller", "pid", "--out", str(tmp_path), "--no-progress"]
-                         + sum([["--set", s] for s in TINY + extra], []))
-    cl = json.loads((tmp_path / "pid.json").read_text())["objective"]["closed_loop"]
-    sq = cl["guard_scenarios"]["square"]
-    assert np.all(np.array(sq["tuned_per_joint"]) <= np.array(sq["start_per_joint"]) * (1 + 1e-9))
-    # the start's J_e there, from the stored trace of the same scenario (not the in-scan reducer)
+    from train import simulate, tune_controller
+    extra = ['tune.guard_scenarios=["square", "disturbance"]', "scenario.square.horizon_s=0.5",
+             "scenario.disturbance.horizon_s=1.0"]
+    sets = sum([["--set", s] for s in TINY + extra], [])
+    tune_controller.main(["--controller", "pid", "--out", str(tmp_path), "--no-progress"] + sets)
+    cl = json.loads((tmp_path / "pid.json").read_text())["objective"]["closed_loop"]["guard_scenarios"]
+    assert set(cl["square"]) == {"J_e"} and set(cl["disturbance"]) == {"J_e", "M_p", "M_pp", "M_a"}
+    for rows in cl.values():
+        for v in rows.values():
+            assert np.all(np.array(v["tuned_per_joint"]) <= np.array(v["start_per_joint"]) * (1 + 1e-9))
+    # the start's J_e on the square, from the in-scan reducer (the guard scores the stored trace)
     cfg = cfglib.load_config(overrides=TINY + extra)
     s = tune.settings_from_config(cfg)
     ctrl = controllers.make("pid", arm)
     sc, H = cfglib.scenario_from_config(cfg, "square", arm, jax.random.PRNGKey(0))
-    tr = jax.jit(make_rollout(arm, ctrl, H, sensor=cfglib.sensor_from_config(cfg)))(
+    red = objectives.law_reducer(arm.dt, H, s.law_w, u_scale=np.asarray(arm.rated_torque))
+    (J, _), div = jax.jit(make_rollout(arm, ctrl, H, sensor=cfglib.sensor_from_config(cfg), reducer=red))(
         cfglib.default_gains(cfg, ctrl, arm.nj, arm), sc)
-    J, _ = objectives.law_objective(tr, arm.dt, s.law_w, np.asarray(arm.rated_torque))
-    np.testing.assert_allclose(sq["start_per_joint"], np.asarray(J), rtol=1e-5)
+    assert not bool(div)
+    np.testing.assert_allclose(cl["square"]["J_e"]["start_per_joint"], np.asarray(J), rtol=1e-5)
+    # Table 2's rows: what train.simulate reports for the same gains and scenario (paper errors, deg)
+    simulate.main(["--controller", "pid", "--scenario", "disturbance", "--out", str(tmp_path / "sim")] + sets)
+    sim = json.loads((tmp_path / "sim" / "pid_disturbance_default.json").read_text())["paper"]
+    for m in ("M_p", "M_pp", "M_a"):
+        np.testing.assert_allclose(cl["disturbance"][m]["start_per_joint"], sim[m], rtol=1e-5)
 
 
 def test_diverged_and_infeasible_candidates_score_inf(arm):

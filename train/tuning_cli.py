@@ -94,10 +94,15 @@ def write_result(out, tag: str, controller: str, label: str, arm, cfg, settings,
     checks = {}
     if g.checks is not None:
         c0, c1 = g.checks["start"], g.checks[g.label]
-        checks = {n: {"start_per_joint": c0[i].tolist(), "tuned_per_joint": c1[i].tolist()}
-                  for i, n in enumerate(settings.guard_scenarios)}
-        print("guard scenarios, J_e mean over joints (no joint of any may be worse): " + ", ".join(
-            f"{n} {np.mean(c0[i]):.5g} -> {np.mean(c1[i]):.5g}" for i, n in enumerate(settings.guard_scenarios)))
+        for i, (n, m) in enumerate(g.check_rows):
+            deg = 1.0 if m == "J_e" else 180.0 / np.pi  # Table 2's metrics in degrees, as train.simulate shows them
+            checks.setdefault(n, {})[m] = {"start_per_joint": (c0[i] * deg).tolist(),
+                                           "tuned_per_joint": (c1[i] * deg).tolist(),
+                                           "unit": "1" if m == "J_e" else "deg"}
+        print(f"guard scenarios ({settings.law_w.errors} errors; mean over joints, start -> kept; "
+              "no joint of any row may be worse): " + ", ".join(
+                  f"{n} {m} {np.mean(v['start_per_joint']):.5g} -> {np.mean(v['tuned_per_joint']):.5g}"
+                  for n, rows in checks.items() for m, v in rows.items()))
     meta = {"config": cfg, "seed": settings.seed, "stage": tag, "generations": settings.ga.generations,
             "population": settings.ga.population, "seconds": res.seconds, "evals_per_s": res.evals_per_s,
             "tuned_fields": list(stage.space.names), **(extra_meta or {})}

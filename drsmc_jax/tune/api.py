@@ -20,7 +20,7 @@ from drsmc_jax.tune.search import GAResult, flatten, run_search
 from drsmc_jax.tune.selection import GuardResult, guard, select
 from drsmc_jax.tune.settings import TuneSettings
 from drsmc_jax.tune.space import encode, stage_params
-from drsmc_jax.tune.stages import Stage, eso_stage, law_stage
+from drsmc_jax.tune.stages import EVAL_BATCH, Stage, eso_stage, law_stage
 
 HAS_ESO = ("ladrc", "drsmc")
 
@@ -60,35 +60,63 @@ def closed_loop_evaluate(arm, cfg: dict, settings: TuneSettings, stage: Stage, c
     return law_stage(arm, cfg, controller, settings, stage.base, actuator=actuator, sharding=sharding).evaluate
 
 
+class NamedChecks:
+    """What the guard also requires no worse on every joint: each named scenario's J_e and,
+    for one with a disturbance, Table 2's M_p, M_p-p and M_a (in J_e's error convention), as
+    train.simulate computes them at the scenario's own horizon with noise seed 0. Not in the
+    paper: J_e barely sees the disturbance's onset peak (on Table 2's scenario 85 % of it is
+    J3, the last 0.1 s), and a set with a lower J_e there raised joint 3's M_p 25 %.
+    `rows`: (scenario, metric) per row; called with params of (P, nj) leaves -> (P, rows, nj),
+    inf where diverged."""
+
+    def __init__(self, arm, cfg: dict, settings: TuneSettings, controller: str, actuator=None):
+        from drsmc_jax import evaluate
+        from drsmc_jax.config import scenario_from_config, scenario_spec, sensor_from_config
+        from drsmc_jax.loop import make_rollout
+        ctrl = controllers.make(controller, arm)
+        self._arm, self._w, self._evaluate = arm, settings.law_w, evaluate
+        self._runs, rows = [], []
+        for name in settings.guard_scenarios:
+            sc, H = scenario_from_config(cfg, name, arm, jax.random.PRNGKey(0))
+            spec = scenario_spec(cfg, name)
+            run = make_rollout(arm, ctrl, H, sensor=sensor_from_config(cfg), actuator=actuator,
+                               unroll=settings.unroll)
+            metrics = TABLE2 if spec.has_disturbance else ()
+            self._runs.append((jax.jit(jax.vmap(run, in_axes=(0, None))), sc, spec, metrics))
+            rows += [(name, "J_e")] + [(name, m) for m in metrics]
+        self.rows = tuple(rows)
+
+    def __call__(self, params) -> np.ndarray:
+        # fixed-size batches (EVAL_BATCH, as stage.evaluate): the guard scores a few sets, then a
+        # different number of mixes, and each new count would compile the full-horizon rollout again
+        arm = self._arm
+        P = jax.tree_util.tree_leaves(params)[0].shape[0]
+        n = -(-P // EVAL_BATCH) * EVAL_BATCH
+        padded = jax.tree_util.tree_map(
+            lambda v: np.concatenate([np.asarray(v), np.repeat(np.asarray(v)[-1:], n - P, 0)]), params)
+        out = np.empty((n, len(self.rows), arm.nj))
+        for i in range(0, n, EVAL_BATCH):
+            p = jax.tree_util.tree_map(lambda v: v[i:i + EVAL_BATCH], padded)
+            r = 0
+            for f, sc, spec, metrics in self._runs:
+                tr = f(p, sc)
+                J, _ = objectives.law_objective(tr, arm.dt, self._w, np.asarray(arm.rated_torque))
+                m = self._evaluate.scenario_metrics(tr, spec, arm.dt, self._w.errors) if metrics else {}
+                vals = np.stack([np.asarray(J)] + [m[k] for k in metrics], 1)  # (EVAL_BATCH, rows, nj)
+                out[i:i + EVAL_BATCH, r:r + vals.shape[1]] = np.where(np.asarray(tr.diverged)[:, None, None],
+                                                                      np.inf, vals)
+                r += vals.shape[1]
+        return np.where(np.isfinite(out), out, np.inf)[:P]
+
+
+TABLE2 = ("M_p", "M_pp", "M_a")  # the metrics a guard scenario with a disturbance also holds
+
+
 def named_checks(arm, cfg: dict, settings: TuneSettings, controller: str, actuator=None):
-    """J_e on each of settings.guard_scenarios, at its own horizon and noise seed 0 as
-    train.simulate runs it: params with (P, nj) leaves -> (P, C, nj), inf where diverged;
-    None when there are none."""
+    """NamedChecks on settings.guard_scenarios, or None when there are none."""
     if not settings.guard_scenarios:
         return None
-    from drsmc_jax.config import scenario_from_config, sensor_from_config
-    from drsmc_jax.loop import make_rollout
-    ctrl = controllers.make(controller, arm)
-    runs = []
-    for name in settings.guard_scenarios:
-        sc, H = scenario_from_config(cfg, name, arm, jax.random.PRNGKey(0))
-        red = objectives.law_reducer(arm.dt, H, settings.law_w, u_scale=np.asarray(arm.rated_torque))
-        run = make_rollout(arm, ctrl, H, sensor=sensor_from_config(cfg), reducer=red, actuator=actuator,
-                           unroll=settings.unroll)
-        runs.append((jax.jit(run), sc))
-
-    def checks(params):
-        # one set at a time: the guard scores a few sets, then a different number of mixes,
-        # and a batched call would compile each full-horizon rollout once per count
-        P = jax.tree_util.tree_leaves(params)[0].shape[0]
-        out = np.empty((P, len(runs), arm.nj))
-        for i in range(P):
-            p = jax.tree_util.tree_map(lambda v: v[i], params)
-            for c, (f, sc) in enumerate(runs):
-                (J, _), div = f(p, sc)
-                out[i, c] = np.inf if bool(div) else np.asarray(J)
-        return np.where(np.isfinite(out), out, np.inf)
-    return checks
+    return NamedChecks(arm, cfg, settings, controller, actuator)
 
 
 def _one(params):

@@ -71,7 +71,8 @@ class GuardResult(NamedTuple):
     J_start: np.ndarray  # (nj,) closed-loop J_e of the start on the validation scenarios
     J_kept: np.ndarray  # (nj,) the same for the kept gains
     table: dict  # label -> (nj,) J_e of every candidate scored
-    checks: dict | None = None  # label -> (C, nj) J_e on the named guard scenarios (None: none)
+    checks: dict | None = None  # label -> (C, nj) on the named guard scenarios' rows (None: none)
+    check_rows: tuple | None = None  # what each of those C rows is (checks.rows, e.g. ("square", "J_e"))
 
 
 def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None) -> GuardResult:
@@ -82,8 +83,9 @@ def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None) -> Gu
     validation scenarios). Among those no worse than the start on any joint,
     the one with the least sum of log J_e; the start itself qualifies. With `checks`
     (params -> (P, C, nj), J_e on named scenarios, each on its own), a set must also be no
-    worse than the start on every joint of each of them, since a mean over random draws
-    answers mostly for its hardest draw (results/tuning_seeds/notes.md)."""
+    worse than the start on every joint of each of them (and, with NamedChecks, on the Table 2
+    metrics of a disturbance scenario), since a mean over random draws answers mostly for its
+    hardest draw (results/tuning_seeds/notes.md)."""
     labels = ["start"] + list(candidates)
     plist = [start] + list(candidates.values())
     J = np.asarray(evaluate(_stack(plist)))
@@ -114,5 +116,6 @@ def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None) -> Gu
         ok &= np.all(C <= C[0] * (1 + 1e-9), axis=(1, 2))
     score = np.where(ok, log_score(J), np.inf)
     i = int(np.argmin(score)) if np.any(np.isfinite(score)) else 0
+    rows = None if C is None else getattr(checks, "rows", tuple(("check", str(r)) for r in range(C.shape[1])))
     return GuardResult(plist[i], labels[i], J[0], J[i], dict(zip(labels, J)),
-                       None if C is None else dict(zip(labels, C)))
+                       None if C is None else dict(zip(labels, C)), rows)
