@@ -9,7 +9,7 @@ import jax
 import numpy as np
 
 from drsmc_jax import config as cfglib
-from drsmc_jax import controllers, tune
+from drsmc_jax import controllers, evaluate, tune
 from drsmc_jax.gains import GainsError, load_gains, save_gains
 from train.common import fail, tuning_parser
 
@@ -94,11 +94,10 @@ def write_result(out, tag: str, controller: str, label: str, arm, cfg, settings,
     checks = {}
     if g.checks is not None:
         c0, c1 = g.checks["start"], g.checks[g.label]
-        for i, (n, m) in enumerate(g.check_rows):
-            deg = 1.0 if m == "J_e" else 180.0 / np.pi  # Table 2's metrics in degrees, as train.simulate shows them
-            checks.setdefault(n, {})[m] = {"start_per_joint": (c0[i] * deg).tolist(),
-                                           "tuned_per_joint": (c1[i] * deg).tolist(),
-                                           "unit": "1" if m == "J_e" else "deg"}
+        for i, (n, m) in enumerate(g.check_rows):  # Table 2's metrics in degrees, as train.simulate shows them
+            checks.setdefault(n, {})[m] = {"start_per_joint": evaluate.display_value(m, c0[i]).tolist(),
+                                           "tuned_per_joint": evaluate.display_value(m, c1[i]).tolist(),
+                                           "unit": evaluate.UNITS.get(m, "1")}
         print(f"guard scenarios ({settings.law_w.errors} errors; mean over joints, start -> kept; "
               "no joint of any row may be worse): " + ", ".join(
                   f"{n} {m} {np.mean(v['start_per_joint']):.5g} -> {np.mean(v['tuned_per_joint']):.5g}"

@@ -20,7 +20,7 @@ from drsmc_jax.tune.search import GAResult, flatten, run_search
 from drsmc_jax.tune.selection import GuardResult, guard, select
 from drsmc_jax.tune.settings import TuneSettings
 from drsmc_jax.tune.space import encode, stage_params
-from drsmc_jax.tune.stages import EVAL_BATCH, Stage, eso_stage, law_stage
+from drsmc_jax.tune.stages import Stage, eso_stage, fixed_batches, law_stage
 
 HAS_ESO = ("ladrc", "drsmc")
 
@@ -87,26 +87,21 @@ class NamedChecks:
         self.rows = tuple(rows)
 
     def __call__(self, params) -> np.ndarray:
-        # fixed-size batches (EVAL_BATCH, as stage.evaluate): the guard scores a few sets, then a
-        # different number of mixes, and each new count would compile the full-horizon rollout again
-        arm = self._arm
-        P = jax.tree_util.tree_leaves(params)[0].shape[0]
-        n = -(-P // EVAL_BATCH) * EVAL_BATCH
-        padded = jax.tree_util.tree_map(
-            lambda v: np.concatenate([np.asarray(v), np.repeat(np.asarray(v)[-1:], n - P, 0)]), params)
-        out = np.empty((n, len(self.rows), arm.nj))
-        for i in range(0, n, EVAL_BATCH):
-            p = jax.tree_util.tree_map(lambda v: v[i:i + EVAL_BATCH], padded)
-            r = 0
-            for f, sc, spec, metrics in self._runs:
-                tr = f(p, sc)
-                J, _ = objectives.law_objective(tr, arm.dt, self._w, np.asarray(arm.rated_torque))
-                m = self._evaluate.scenario_metrics(tr, spec, arm.dt, self._w.errors) if metrics else {}
-                vals = np.stack([np.asarray(J)] + [m[k] for k in metrics], 1)  # (EVAL_BATCH, rows, nj)
-                out[i:i + EVAL_BATCH, r:r + vals.shape[1]] = np.where(np.asarray(tr.diverged)[:, None, None],
-                                                                      np.inf, vals)
-                r += vals.shape[1]
-        return np.where(np.isfinite(out), out, np.inf)[:P]
+        # fixed-size batches (as stage.evaluate): the guard scores a few sets, then a different
+        # number of mixes, and each new count would compile the full-horizon rollout again
+        P, batches = fixed_batches(params)
+        return np.concatenate([self._score(b) for b in batches])[:P]
+
+    def _score(self, params) -> np.ndarray:
+        arm, rows = self._arm, []
+        for f, sc, spec, metrics in self._runs:
+            tr = f(params, sc)
+            J, _ = objectives.law_objective(tr, arm.dt, self._w, np.asarray(arm.rated_torque))
+            m = self._evaluate.scenario_metrics(tr, spec, arm.dt, self._w.errors) if metrics else {}
+            vals = np.stack([np.asarray(J)] + [m[k] for k in metrics], 1)  # (batch, rows, nj)
+            rows.append(np.where(np.asarray(tr.diverged)[:, None, None], np.inf, vals))
+        out = np.concatenate(rows, 1)
+        return np.where(np.isfinite(out), out, np.inf)
 
 
 TABLE2 = ("M_p", "M_pp", "M_a")  # the metrics a guard scenario with a disturbance also holds

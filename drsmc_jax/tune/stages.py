@@ -57,6 +57,16 @@ def distribute(score_fn, sharding):
 EVAL_BATCH = 4  # sets per validation call (the guard's start, pick, refined pick, one spare)
 
 
+def fixed_batches(params, size: int = EVAL_BATCH):
+    """params with (P, ...) leaves -> (P, list of params with (size, ...) leaves), the last
+    padded with copies of the final set, so a jit over one batch compiles once for any P."""
+    P = jax.tree_util.tree_leaves(params)[0].shape[0]
+    n = -(-P // size) * size
+    padded = jax.tree_util.tree_map(
+        lambda v: jnp.concatenate([jnp.asarray(v), jnp.repeat(jnp.asarray(v)[-1:], n - P, 0)]), params)
+    return P, [jax.tree_util.tree_map(lambda v: v[i:i + size], padded) for i in range(0, n, size)]
+
+
 def _scorers(draw, score, feasible, base, space: ga.Space, settings: TuneSettings, sharding):
     """fitness(genes, key) on n_scenarios drawn from key (inf where `feasible` says no),
     and evaluate(params) on the fixed validation draw: the plain closed-loop score,
@@ -82,14 +92,9 @@ def _scorers(draw, score, feasible, base, space: ga.Space, settings: TuneSetting
         # fixed-size batches: selection, the progress bar and the guard score 1, 2, 3 or 25
         # sets, and each new count recompiled the validation rollout (~23 s on a 2-core CPU,
         # against ~0.02 s to run one set)
-        P = jax.tree_util.tree_leaves(params)[0].shape[0]
-        n = -(-P // EVAL_BATCH) * EVAL_BATCH
-        padded = jax.tree_util.tree_map(
-            lambda v: jnp.concatenate([jnp.asarray(v), jnp.repeat(jnp.asarray(v)[-1:], n - P, 0)]), params)
+        P, batches = fixed_batches(params)
         d = draw_val(key)
-        out = [score_params(jax.tree_util.tree_map(lambda v: v[i:i + EVAL_BATCH], padded), d)
-               for i in range(0, n, EVAL_BATCH)]
-        return jnp.concatenate(out)[:P]
+        return jnp.concatenate([score_params(b, d) for b in batches])[:P]
 
     return fitness, evaluate
 
