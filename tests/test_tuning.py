@@ -11,6 +11,7 @@ from drsmc_jax import config as cfglib
 from drsmc_jax import controllers, eso as eso_lib, ga, objectives, tune
 from drsmc_jax.controllers import base as cbase
 from drsmc_jax.gains import load_gains
+from drsmc_jax.tune import selection
 from drsmc_jax.tune.stages import EVAL_BATCH
 from drsmc_jax.loop import make_rollout, stack_scenarios
 
@@ -351,6 +352,48 @@ def test_guard_scenarios_refuse_a_set_better_on_the_draws_but_worse_on_a_named_s
     assert g.label == "start"
     with pytest.raises(cfglib.ConfigError, match="'tune.guard_scenarios' names unknown scenario 'nope'"):
         tune.settings_from_config(cfglib.load_config(overrides=['tune.guard_scenarios=["square", "nope"]']))
+
+
+def test_named_rows_bound_each_joint_and_each_rows_mean():
+    start = _GuardP(_GuardLaw(jnp.array([1.0, 1.0, 1.0]), jnp.array([5.0, 5.0, 5.0])))
+
+    def evaluate(p):  # the draws: every beta1 != 1 helps every joint
+        return np.where(np.asarray(p.law.beta1) == 1.0, 1.0, 0.5)
+
+    def checks(p):  # (P, 1, nj): beta1 = 2 helps joints 1, 3 and costs joint 2 3 %; 3 costs it 8 %;
+        b = np.asarray(p.law.beta1)  # 4 costs every joint 4 % (the mean is worse)
+        c = np.ones_like(b)
+        c = np.where(b == 2.0, np.array([0.8, 1.03, 0.8]), c)
+        c = np.where(b == 3.0, np.array([0.8, 1.08, 0.8]), c)
+        c = np.where(b == 4.0, 1.04, c)
+        return c[:, None, :]
+
+    def one(v):
+        return cbase.replace(start, beta1=jnp.full(3, v))
+
+    for v, rise, kept in [(2.0, 0.05, True), (2.0, 0.0, False), (3.0, 0.05, False), (4.0, 0.05, False)]:
+        g = tune.guard(evaluate, start, {"tuned": one(v)}, checks=checks, rise_max=rise)
+        assert (g.label == "tuned") == kept, (v, rise)
+    # an extra set is scored beside the candidates (not mixed) and kept when it alone qualifies
+    g = tune.guard(evaluate, start, {"tuned": one(3.0)}, ("beta1",), checks=checks, extra={"alt": one(2.0)},
+                   rise_max=0.05)
+    assert g.label == "alt" and set(g.table) == {"start", "tuned", "alt", "tuned on joints [1, 3], start elsewhere"}
+    for bad in ("tune.guard_rise_max=1.0", "tune.guard_shrinks=[0.5, 1.0]", "tune.guard_pool=-1"):
+        with pytest.raises(cfglib.ConfigError, match=bad.split("=")[0].replace(".", "\\.")):
+            tune.settings_from_config(cfglib.load_config(overrides=[bad]))
+
+
+def test_alternatives_are_distinct_qualified_sets_and_shrunk_picks():
+    start, pick = np.zeros((2, 1)), np.ones((2, 1))
+    other = np.full((2, 1), 0.3)
+    pool = np.stack([pick, start, other, other, np.full((2, 1), 0.7)])
+    score = np.array([-3.0, -2.0, -1.0, -1.0, np.inf])  # the last did not qualify on the draws
+    alt = selection.alternatives(pool, score, start, pick, n=4, shrinks=(0.5, 0.1))
+    assert list(alt) == ["validation rank 2", "pick shrunk to 0.5 of its step from the start",
+                         "pick shrunk to 0.1 of its step from the start"]
+    np.testing.assert_array_equal(alt["validation rank 2"], other)
+    np.testing.assert_allclose(alt["pick shrunk to 0.1 of its step from the start"], 0.1)
+    assert selection.alternatives(pool, score, start, start, n=0, shrinks=(0.5,)) == {}  # pick = start: none
 
 
 def test_boundary_layer_bound_makes_chattering_laws_infeasible(arm):

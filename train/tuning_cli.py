@@ -98,8 +98,8 @@ def write_result(out, tag: str, controller: str, label: str, arm, cfg, settings,
             checks.setdefault(n, {})[m] = {"start_per_joint": evaluate.display_value(m, c0[i]).tolist(),
                                            "tuned_per_joint": evaluate.display_value(m, c1[i]).tolist(),
                                            "unit": evaluate.UNITS.get(m, "1")}
-        print(f"guard scenarios ({settings.law_w.errors} errors; mean over joints, start -> kept; "
-              "no joint of any row may be worse): " + ", ".join(
+        print(f"guard scenarios ({settings.law_w.errors} errors; mean over joints, start -> kept; no row's mean "
+              f"may be worse, nor any joint by more than {settings.guard_rise_max:.0%}): " + ", ".join(
                   f"{n} {m} {np.mean(v['start_per_joint']):.5g} -> {np.mean(v['tuned_per_joint']):.5g}"
                   for n, rows in checks.items() for m, v in rows.items()))
     meta = {"config": cfg, "seed": settings.seed, "stage": tag, "generations": settings.ga.generations,

@@ -17,7 +17,7 @@ from drsmc_jax import controllers, objectives
 from drsmc_jax.controllers import base as cbase
 from drsmc_jax.tune.gradient import refine
 from drsmc_jax.tune.search import GAResult, flatten, run_search
-from drsmc_jax.tune.selection import GuardResult, guard, select
+from drsmc_jax.tune.selection import GuardResult, alternatives, guard, ranked
 from drsmc_jax.tune.settings import TuneSettings
 from drsmc_jax.tune.space import encode, stage_params
 from drsmc_jax.tune.stages import Stage, eso_stage, fixed_batches, law_stage
@@ -61,10 +61,10 @@ def closed_loop_evaluate(arm, cfg: dict, settings: TuneSettings, stage: Stage, c
 
 
 class NamedChecks:
-    """What the guard also requires no worse on every joint: each named scenario's J_e and,
-    for one with a disturbance, Table 2's M_p, M_p-p and M_a (in J_e's error convention), as
-    train.simulate computes them at the scenario's own horizon with noise seed 0. Not in the
-    paper: J_e barely sees the disturbance's onset peak (on Table 2's scenario 85 % of it is
+    """What the guard also scores (each row's mean no worse, each joint within tune.guard_rise_max):
+    each named scenario's J_e and, for one with a disturbance, Table 2's M_p, M_p-p and M_a (in
+    J_e's error convention), as train.simulate computes them at the scenario's own horizon with
+    noise seed 0. Not in the paper: J_e barely sees the disturbance's onset peak (on Table 2's scenario 85 % of it is
     J3, the last 0.1 s), and a set with a lower J_e there raised joint 3's M_p 25 %.
     `rows`: (scenario, metric) per row; called with params of (P, nj) leaves -> (P, rows, nj),
     inf where diverged."""
@@ -75,6 +75,7 @@ class NamedChecks:
         from drsmc_jax.loop import make_rollout
         ctrl = controllers.make(controller, arm)
         self._arm, self._w, self._evaluate = arm, settings.law_w, evaluate
+        self._cfg, self._names = cfg, settings.guard_scenarios
         self._runs, rows = [], []
         for name in settings.guard_scenarios:
             sc, H = scenario_from_config(cfg, name, arm, jax.random.PRNGKey(0))
@@ -85,6 +86,15 @@ class NamedChecks:
             self._runs.append((jax.jit(jax.vmap(run, in_axes=(0, None))), sc, spec, metrics))
             rows += [(name, "J_e")] + [(name, m) for m in metrics]
         self.rows = tuple(rows)
+
+    def with_noise_seed(self, seed: int) -> "NamedChecks":
+        """The same checks (the same compiled rollouts) on sensor-noise seed `seed`."""
+        import copy
+        from drsmc_jax.config import scenario_from_config
+        out = copy.copy(self)
+        out._runs = [(f, scenario_from_config(self._cfg, n, self._arm, jax.random.PRNGKey(seed))[0], spec, m)
+                     for (f, _, spec, m), n in zip(self._runs, self._names)]
+        return out
 
     def __call__(self, params) -> np.ndarray:
         # fixed-size batches (as stage.evaluate): the guard scores a few sets, then a different
@@ -125,14 +135,17 @@ def tune(stage: Stage, settings: TuneSettings, *, start, nj: int, closed_loop: C
     """Search `stage` from `start` (settings.optimizer), pick on the validation draw, refine
     (settings.refine_steps), then guard: score the start and every candidate in closed loop
     (`closed_loop`, default stage.evaluate) and keep the best that is no worse on any joint
-    (and, with `checks`, on any joint of any named scenario: named_checks)."""
+    (and, with `checks`, no worse on any named row's mean over joints nor on any of its joints
+    by more than settings.guard_rise_max: named_checks; then the next sets of the validation
+    ranking and the shrunk pick are scored as well)."""
     seed = encode(stage.space, start)
     res = run_search(stage, settings, nj=nj, seeds=[seed], ckpt=checkpoint, resume=resume, progress=progress,
                      fingerprint_extra=fingerprint_extra, stop_after=stop_after, sharding=sharding,
                      provenance=provenance)
     if res.generations_run < settings.ga.generations:
         return TuneResult(start, None, None, None, res, None, True)
-    genes = select(stage, res, start_genes=seed)
+    pool, score = ranked(stage, res, start_genes=seed)
+    genes = pool[0]
     candidates = {"GA pick" if settings.optimizer == "ga" else f"{settings.optimizer.upper()} pick":
                   stage_params(stage, genes)}
     refined = None
@@ -142,7 +155,12 @@ def tune(stage: Stage, settings: TuneSettings, *, start, nj: int, closed_loop: C
                    "steps": settings.refine_steps}
         candidates[f"{next(iter(candidates))} + gradient refinement"] = stage_params(stage, g2)
     evaluate = closed_loop or stage.evaluate
-    g = guard(evaluate, start, candidates, mix_fields=stage.space.names, checks=checks)
+    extra = None
+    if checks is not None:  # the named rows rank sets differently from the draws: score more of them
+        extra = {k: stage_params(stage, v) for k, v in alternatives(
+            pool, score, seed, genes, n=settings.guard_pool, shrinks=settings.guard_shrinks).items()}
+    g = guard(evaluate, start, candidates, mix_fields=stage.space.names, checks=checks, extra=extra,
+              rise_max=settings.guard_rise_max)
     if evaluate is stage.evaluate:
         J0, J1 = g.J_start, g.J_kept
     else:

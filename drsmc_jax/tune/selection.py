@@ -21,16 +21,16 @@ def log_score(J) -> np.ndarray:
                     np.inf)
 
 
-def select(stage: Stage, result: GAResult, *, top: int = 8, hall: int = 16, start_genes=None):
-    """The tuned genes (nj, d), chosen on the fixed validation scenarios.
+def ranked(stage: Stage, result: GAResult, *, top: int = 8, hall: int = 16, start_genes=None):
+    """Every candidate set (m, nj, d), best first on the fixed validation scenarios, and its score.
 
     Candidates: the final population's `top` members per joint, the last `hall`
     generations' bests and the starting gains. Each joint's best is assembled
     into one set; because the joints are simulated together (a coupled arm),
     that set is scored again as a whole, beside every candidate as it stands.
-    The pick is the lowest sum over joints of log J among the sets that are no
-    worse than the start on any joint (the start itself qualifies), so a noisy
-    training draw or an unlucky assembly never returns worse gains than the start.
+    The score is the sum over joints of log J; a set worse than the start on any
+    joint scores inf (the start itself qualifies), so a noisy training draw or an
+    unlucky assembly never ranks above the start.
     """
     f = np.where(np.isfinite(result.fitness), result.fitness, np.inf)
     order = np.argsort(f, axis=0)[:top]  # (top, nj) member indices per joint
@@ -58,7 +58,35 @@ def select(stage: Stage, result: GAResult, *, top: int = 8, hall: int = 16, star
     if start_genes is not None:
         no_worse = np.all(Jp <= Jp[-1] * (1 + 1e-9), axis=1)  # pool[-1] is the start
         logsum = np.where(no_worse, logsum, np.inf)
-    return pool[int(np.argmin(logsum))]
+    order = np.argsort(logsum, kind="stable")  # ties: the first, as argmin
+    return pool[order], logsum[order]
+
+
+def select(stage: Stage, result: GAResult, *, top: int = 8, hall: int = 16, start_genes=None):
+    """The tuned genes (nj, d): the best of `ranked`."""
+    return ranked(stage, result, top=top, hall=hall, start_genes=start_genes)[0][0]
+
+
+def alternatives(pool, score, start_genes, pick, *, n: int, shrinks=()) -> dict:
+    """Further sets for the named guard, label -> genes: the next `n` distinct sets of
+    `ranked`'s pool that qualified there (not the pick, not the start), and the pick moved
+    back toward the start by each factor in `shrinks` (start + a (pick - start), in gene
+    units). The GA ranks by the validation draws alone, so its pick is one of many sets
+    that differ there by a few per cent and on the named scenarios by much more (measured
+    on DRSMC, results/tuning_seeds/notes.md)."""
+    start_genes, pick = np.asarray(start_genes), np.asarray(pick)
+    out, seen = {}, [start_genes, pick]
+    for g, s in zip(pool, score):
+        if len(out) >= n or not np.isfinite(s):
+            break
+        if any(np.array_equal(g, h) for h in seen):
+            continue
+        seen.append(g)
+        out[f"validation rank {len(out) + 2}"] = g
+    if not np.array_equal(pick, start_genes):
+        for a in shrinks:
+            out[f"pick shrunk to {a:g} of its step from the start"] = start_genes + a * (pick - start_genes)
+    return out
 
 
 def _stack(params_list):
@@ -75,7 +103,8 @@ class GuardResult(NamedTuple):
     check_rows: tuple | None = None  # what each of those C rows is (checks.rows, e.g. ("square", "J_e"))
 
 
-def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None) -> GuardResult:
+def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None, extra: dict | None = None,
+          rise_max: float = 0.0) -> GuardResult:
     """Never return worse gains than the start: score the start, every candidate
     and (with `mix_fields`) each candidate's per-joint mix with the start (its
     `mix_fields` taken only on the joints where it helps) in closed loop under
@@ -85,9 +114,12 @@ def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None) -> Gu
     (params -> (P, C, nj), J_e on named scenarios, each on its own), a set must also be no
     worse than the start on every joint of each of them (and, with NamedChecks, on the Table 2
     metrics of a disturbance scenario), since a mean over random draws answers mostly for its
-    hardest draw (results/tuning_seeds/notes.md)."""
-    labels = ["start"] + list(candidates)
-    plist = [start] + list(candidates.values())
+    hardest draw (results/tuning_seeds/notes.md). On those rows the bound is looser than on the
+    draws: each row's mean over joints must be no worse, and each joint may rise by at most
+    `rise_max` (relative; 0: none). `extra` (label -> params) are scored beside the candidates
+    but not mixed (the named guard's alternatives)."""
+    labels = ["start"] + list(candidates) + list(extra or {})
+    plist = [start] + list(candidates.values()) + list((extra or {}).values())
     J = np.asarray(evaluate(_stack(plist)))
     J = np.where(np.isfinite(J), J, np.inf)
     C = None if checks is None else np.asarray(checks(_stack(plist)))
@@ -95,7 +127,7 @@ def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None) -> Gu
         C = np.where(np.isfinite(C), C, np.inf)
     if mix_fields:
         mixes = {}
-        for i, (lab, p, Jc) in enumerate(zip(labels[1:], plist[1:], J[1:]), 1):
+        for i, (lab, p, Jc) in enumerate(zip(labels[1:len(candidates) + 1], plist[1:], J[1:]), 1):
             keep = Jc <= J[0]
             if C is not None:
                 keep = keep & np.all(C[i] <= C[0], axis=0)
@@ -113,7 +145,11 @@ def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None) -> Gu
             plist += list(mixes.values())
     ok = np.all(J <= J[0] * (1 + 1e-9), axis=1)  # the joints are coupled: every joint must hold
     if C is not None:
-        ok &= np.all(C <= C[0] * (1 + 1e-9), axis=(1, 2))
+        # departure from a strict per-joint rule (measured, results/tuning_seeds/notes.md): on the
+        # coupled arm no DRSMC set of three GA seeds held all 30 rows x joints, while sets that
+        # improve every row's mean traded a few per cent on one joint
+        ok &= np.all(C <= C[0] * (1 + max(rise_max, 1e-9)), axis=(1, 2))
+        ok &= np.all(C.mean(-1) <= C[0].mean(-1) * (1 + 1e-9), axis=1)
     score = np.where(ok, log_score(J), np.inf)
     i = int(np.argmin(score)) if np.any(np.isfinite(score)) else 0
     rows = None if C is None else getattr(checks, "rows", tuple(("check", str(r)) for r in range(C.shape[1])))

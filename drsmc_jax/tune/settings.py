@@ -67,6 +67,9 @@ class TuneSettings:
     optimizer: str  # population optimiser: "ga" (the paper's) or "cma" (CMA-ES, drsmc_jax.optim)
     cma_std: float  # CMA-ES initial step size in gene units
     guard_scenarios: tuple  # config scenarios the guard also requires no worse, each on its own
+    guard_pool: int  # further validation-ranked sets the named guard scores beside the pick
+    guard_shrinks: tuple  # the pick moved back toward the start by these factors, also scored there
+    guard_rise_max: float  # the most one joint of a named row may rise (relative), each row's mean no worse
 
     def eso_floor(self, controller: str) -> float:
         """The observer floor of `controller` (beta3 / beta2, rad/s; 0: none)."""
@@ -101,7 +104,8 @@ def settings_from_config(cfg: dict) -> TuneSettings:
             unroll=int(t["unroll"]), loop=str(t["loop"]), bl_gain_max=float(t["bl_gain_max"]),
             eso_dist_bw_min=tuple((str(k), float(v)) for k, v in t["eso_dist_bw_min"].items()),
             optimizer=str(t["optimizer"]), cma_std=float(t["cma_std"]),
-            guard_scenarios=tuple(str(n) for n in t["guard_scenarios"]))
+            guard_scenarios=tuple(str(n) for n in t["guard_scenarios"]), guard_pool=int(t["guard_pool"]),
+            guard_shrinks=tuple(float(a) for a in t["guard_shrinks"]), guard_rise_max=float(t["guard_rise_max"]))
         objectives.check_errors(s.law_w)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"config [tune]: {exc}") from exc
@@ -120,6 +124,12 @@ def settings_from_config(cfg: dict) -> TuneSettings:
         if k not in ("ladrc", "drsmc") or v < 0:
             raise ConfigError(f"config field 'tune.eso_dist_bw_min.{k}' must name a law with an ESO "
                               f"(ladrc, drsmc) and be >= 0, got {v}")
+    if s.guard_pool < 0:
+        raise ConfigError(f"config field 'tune.guard_pool' must be >= 0, got {s.guard_pool}")
+    if not all(0 < a < 1 for a in s.guard_shrinks):
+        raise ConfigError(f"config field 'tune.guard_shrinks' must hold factors in (0, 1), got {list(s.guard_shrinks)}")
+    if not 0 <= s.guard_rise_max < 1:
+        raise ConfigError(f"config field 'tune.guard_rise_max' must be in [0, 1), got {s.guard_rise_max}")
     for n in s.guard_scenarios:
         if n not in cfg["scenario"]:
             raise ConfigError(f"config field 'tune.guard_scenarios' names unknown scenario {n!r}; "
