@@ -166,12 +166,13 @@ def test_named_guard_scenarios_score_the_start_as_simulate_runs_it(tmp_path, arm
     tune_controller.main(["--controller", "pid", "--out", str(tmp_path), "--no-progress"] + sets)
     cl = json.loads((tmp_path / "pid.json").read_text())["objective"]["closed_loop"]["guard_scenarios"]
     assert set(cl["square"]) == {"J_e"} and set(cl["disturbance"]) == {"J_e", "M_p", "M_pp", "M_a"}
-    for rows in cl.values():
-        for v in rows.values():
-            assert np.all(np.array(v["tuned_per_joint"]) <= np.array(v["start_per_joint"]) * (1 + 1e-9))
-    # the start's J_e on the square, from the in-scan reducer (the guard scores the stored trace)
     cfg = cfglib.load_config(overrides=TINY + extra)
     s = tune.settings_from_config(cfg)
+    for rows in cl.values():  # the guard's rule: each row's mean no worse, each joint within the bound
+        for v in rows.values():
+            t, s0 = np.array(v["tuned_per_joint"]), np.array(v["start_per_joint"])
+            assert np.all(t <= s0 * (1 + s.guard_rise_max)) and t.mean() <= s0.mean() * (1 + 1e-6)
+    # the start's J_e on the square, from the in-scan reducer (the guard scores the stored trace)
     ctrl = controllers.make("pid", arm)
     sc, H = cfglib.scenario_from_config(cfg, "square", arm, jax.random.PRNGKey(0))
     red = objectives.law_reducer(arm.dt, H, s.law_w, u_scale=np.asarray(arm.rated_torque))
