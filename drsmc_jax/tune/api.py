@@ -64,36 +64,39 @@ class NamedChecks:
     """What the guard also scores (each row's mean no worse, each joint within tune.guard_rise_max):
     each named scenario's J_e and, for one with a disturbance, Table 2's M_p, M_p-p and M_a (in
     J_e's error convention), as train.simulate computes them at the scenario's own horizon with
-    noise seed 0. Not in the paper: J_e barely sees the disturbance's onset peak (on Table 2's scenario 85 % of it is
-    J3, the last 0.1 s), and a set with a lower J_e there raised joint 3's M_p 25 %.
+    noise seed 0. Not in the paper: J_e barely sees the disturbance's onset peak (on Table 2's
+    scenario 85 % of it is J3, the last 0.1 s), and a set with a lower J_e there raised joint 3's
+    M_p 25 %.
     `rows`: (scenario, metric) per row; called with params of (P, nj) leaves -> (P, rows, nj),
     inf where diverged."""
 
     def __init__(self, arm, cfg: dict, settings: TuneSettings, controller: str, actuator=None):
         from drsmc_jax import evaluate
-        from drsmc_jax.config import scenario_from_config, scenario_spec, sensor_from_config
+        from drsmc_jax.config import scenario_spec, sensor_from_config
         from drsmc_jax.loop import make_rollout
         ctrl = controllers.make(controller, arm)
         self._arm, self._w, self._evaluate = arm, settings.law_w, evaluate
         self._cfg, self._names = cfg, settings.guard_scenarios
         self._runs, rows = [], []
         for name in settings.guard_scenarios:
-            sc, H = scenario_from_config(cfg, name, arm, jax.random.PRNGKey(0))
             spec = scenario_spec(cfg, name)
-            run = make_rollout(arm, ctrl, H, sensor=sensor_from_config(cfg), actuator=actuator,
+            run = make_rollout(arm, ctrl, spec.horizon(arm.dt), sensor=sensor_from_config(cfg), actuator=actuator,
                                unroll=settings.unroll)
             metrics = TABLE2 if spec.has_disturbance else ()
-            self._runs.append((jax.jit(jax.vmap(run, in_axes=(0, None))), sc, spec, metrics))
+            self._runs.append((jax.jit(jax.vmap(run, in_axes=(0, None))), spec, metrics))
             rows += [(name, "J_e")] + [(name, m) for m in metrics]
         self.rows = tuple(rows)
+        self._scenarios = self._draw(0)
+
+    def _draw(self, seed: int) -> list:
+        from drsmc_jax.config import scenario_from_config
+        return [scenario_from_config(self._cfg, n, self._arm, jax.random.PRNGKey(seed))[0] for n in self._names]
 
     def with_noise_seed(self, seed: int) -> "NamedChecks":
         """The same checks (the same compiled rollouts) on sensor-noise seed `seed`."""
         import copy
-        from drsmc_jax.config import scenario_from_config
         out = copy.copy(self)
-        out._runs = [(f, scenario_from_config(self._cfg, n, self._arm, jax.random.PRNGKey(seed))[0], spec, m)
-                     for (f, _, spec, m), n in zip(self._runs, self._names)]
+        out._scenarios = self._draw(seed)
         return out
 
     def __call__(self, params) -> np.ndarray:
@@ -104,7 +107,7 @@ class NamedChecks:
 
     def _score(self, params) -> np.ndarray:
         arm, rows = self._arm, []
-        for f, sc, spec, metrics in self._runs:
+        for (f, spec, metrics), sc in zip(self._runs, self._scenarios):
             tr = f(params, sc)
             J, _ = objectives.law_objective(tr, arm.dt, self._w, np.asarray(arm.rated_torque))
             m = self._evaluate.scenario_metrics(tr, spec, arm.dt, self._w.errors) if metrics else {}

@@ -66,7 +66,7 @@ class TuneSettings:
     eso_dist_bw_min: tuple  # ((controller, floor of the observer's beta3 / beta2 [rad/s]), ...)
     optimizer: str  # population optimiser: "ga" (the paper's) or "cma" (CMA-ES, drsmc_jax.optim)
     cma_std: float  # CMA-ES initial step size in gene units
-    guard_scenarios: tuple  # config scenarios the guard also requires no worse, each on its own
+    guard_scenarios: tuple  # config scenarios the guard also scores, each on its own (NamedChecks)
     guard_pool: int  # further validation-ranked sets the named guard scores beside the pick
     guard_shrinks: tuple  # the pick moved back toward the start by these factors, also scored there
     guard_rise_max: float  # the most one joint of a named row may rise (relative), each row's mean no worse
