@@ -161,7 +161,7 @@ def test_tune_controller_small_budget_beats_defaults(tmp_path):
 def test_named_guard_scenarios_score_the_start_as_simulate_runs_it(tmp_path, arm):
     from train import simulate, tune_controller
     extra = ['tune.guard_scenarios=["square", "disturbance"]', "scenario.square.horizon_s=0.5",
-             "scenario.disturbance.horizon_s=1.0"]
+             "scenario.disturbance.horizon_s=1.0", "tune.guard_noise_seeds=2"]
     sets = sum([["--set", s] for s in TINY + extra], [])
     tune_controller.main(["--controller", "pid", "--out", str(tmp_path), "--no-progress"] + sets)
     cl = json.loads((tmp_path / "pid.json").read_text())["objective"]["closed_loop"]["guard_scenarios"]
@@ -172,19 +172,29 @@ def test_named_guard_scenarios_score_the_start_as_simulate_runs_it(tmp_path, arm
         for v in rows.values():
             t, s0 = np.array(v["tuned_per_joint"]), np.array(v["start_per_joint"])
             assert np.all(t <= s0 * (1 + s.guard_rise_max)) and t.mean() <= s0.mean() * (1 + 1e-6)
-    # the start's J_e on the square, from the in-scan reducer (the guard scores the stored trace)
+    # each row is the mean over noise seeds 0 and 1. The start's J_e on the square, from the
+    # in-scan reducer (the guard scores the stored trace)
     ctrl = controllers.make("pid", arm)
-    sc, H = cfglib.scenario_from_config(cfg, "square", arm, jax.random.PRNGKey(0))
+    H = cfglib.scenario_from_config(cfg, "square", arm, jax.random.PRNGKey(0))[1]
     red = objectives.law_reducer(arm.dt, H, s.law_w, u_scale=np.asarray(arm.rated_torque))
-    (J, _), div = jax.jit(make_rollout(arm, ctrl, H, sensor=cfglib.sensor_from_config(cfg), reducer=red))(
-        cfglib.default_gains(cfg, ctrl, arm.nj, arm), sc)
-    assert not bool(div)
-    np.testing.assert_allclose(cl["square"]["J_e"]["start_per_joint"], np.asarray(J), rtol=1e-5)
-    # Table 2's rows: what train.simulate reports for the same gains and scenario (paper errors, deg)
-    simulate.main(["--controller", "pid", "--scenario", "disturbance", "--out", str(tmp_path / "sim")] + sets)
-    sim = json.loads((tmp_path / "sim" / "pid_disturbance_default.json").read_text())["paper"]
+    run = jax.jit(make_rollout(arm, ctrl, H, sensor=cfglib.sensor_from_config(cfg), reducer=red))
+    Js = []
+    for seed in (0, 1):
+        (J, _), div = run(cfglib.default_gains(cfg, ctrl, arm.nj, arm),
+                          cfglib.scenario_from_config(cfg, "square", arm, jax.random.PRNGKey(seed))[0])
+        assert not bool(div)
+        Js.append(np.asarray(J))
+    assert np.max(np.abs(Js[1] / Js[0] - 1)) > 1e-4  # the seeds differ, so the mean is tested
+    np.testing.assert_allclose(cl["square"]["J_e"]["start_per_joint"], np.mean(Js, 0), rtol=1e-5)
+    # Table 2's rows: the mean of what train.simulate reports on seeds 0 and 1 (paper errors, deg)
+    sim = []
+    for seed in (0, 1):
+        simulate.main(["--controller", "pid", "--scenario", "disturbance", "--seed", str(seed),
+                       "--out", str(tmp_path / f"sim{seed}")] + sets)
+        sim.append(json.loads((tmp_path / f"sim{seed}" / "pid_disturbance_default.json").read_text())["paper"])
     for m in ("M_p", "M_pp", "M_a"):
-        np.testing.assert_allclose(cl["disturbance"][m]["start_per_joint"], sim[m], rtol=1e-5)
+        np.testing.assert_allclose(cl["disturbance"][m]["start_per_joint"],
+                                   np.mean([np.asarray(x[m]) for x in sim], 0), rtol=1e-5)
 
 
 def test_diverged_and_infeasible_candidates_score_inf(arm):
@@ -379,7 +389,8 @@ def test_named_rows_bound_each_joint_and_each_rows_mean():
     g = tune.guard(evaluate, start, {"tuned": one(3.0)}, ("beta1",), checks=checks, extra={"alt": one(2.0)},
                    rise_max=0.05)
     assert g.label == "alt" and set(g.table) == {"start", "tuned", "alt", "tuned on joints [1, 3], start elsewhere"}
-    for bad in ("tune.guard_rise_max=1.0", "tune.guard_shrinks=[0.5, 1.0]", "tune.guard_pool=-1"):
+    for bad in ("tune.guard_rise_max=1.0", "tune.guard_shrinks=[0.5, 1.0]", "tune.guard_pool=-1",
+                "tune.guard_noise_seeds=0"):
         with pytest.raises(cfglib.ConfigError, match=bad.split("=")[0].replace(".", "\\.")):
             tune.settings_from_config(cfglib.load_config(overrides=[bad]))
 

@@ -1,9 +1,12 @@
 """How far the named guard's rows move between sensor-noise seeds, at each controller's defaults.
 
     python tools/guard_noise_spread.py [--seeds 8] [--controllers drsmc,pid,smc,ladrc] [--set k=v ...]
+    python tools/guard_noise_spread.py --controllers drsmc --gains A.json [B.json ...]
 
-The guard scores its rows on noise seed 0 alone, so a rise smaller than this spread is not
-resolved by one seed; tune.guard_rise_max is chosen against it (README, 'Named guard scenarios').
+The guard scores its rows on noise seed 0 alone. The first form prints each row's spread at the
+defaults; the second the paired question the guard asks: each file's rise over the defaults on
+the same noise seed, per seed, and whether the guard's verdict on the rows (each row's mean no
+worse, each joint within tune.guard_rise_max) holds on every seed (README, 'Named guard scenarios').
 """
 from __future__ import annotations
 
@@ -23,12 +26,17 @@ def main(argv=None):
     p.add_argument("--controllers", default="drsmc,pid,smc,ladrc")
     p.add_argument("--config", default=None)
     p.add_argument("--set", action="append", default=[])
+    p.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. first-seed + seeds - 1 "
+                   "(the guard uses 0 .. tune.guard_noise_seeds - 1; later ones are held out)")
+    p.add_argument("--gains", nargs="+", default=[], help="gains files to compare with the defaults, paired by seed")
     a = p.parse_args(argv)
     cfg = cfglib.load_config(a.config, a.set)
     arm = cfglib.arm_from_config(cfg)
     settings = tune.settings_from_config(cfg)
     if not settings.guard_scenarios:
         raise SystemExit("tune.guard_scenarios is empty: nothing to measure")
+    if a.gains:
+        return paired(a, cfg, arm, settings)
     print(f"named guard rows at the defaults over sensor-noise seeds 0-{a.seeds - 1}: "
           "(max - min) / seed 0's value, per joint [%]")
     for c in a.controllers.split(","):
@@ -40,6 +48,36 @@ def main(argv=None):
         print(c)
         for (name, metric), row in zip(checks.rows, spread):
             print(f"  {name:>14} {metric:<5} " + " ".join(f"{x:6.2f}" for x in row) + f"   max {row.max():.2f}")
+
+
+def paired(a, cfg, arm, settings):
+    from drsmc_jax.gains import load_gains
+    if "," in a.controllers:
+        raise SystemExit("--gains compares files of one controller: pass --controllers NAME")
+    c = a.controllers
+    ctrl = controllers.make(c, arm)
+    plist = [cfglib.default_gains(cfg, ctrl, arm.nj, arm)] + [load_gains(f, ctrl, arm) for f in a.gains]
+    stacked = jax.tree_util.tree_map(lambda *v: np.stack([np.asarray(x) for x in v]), *plist)
+    checks = NamedChecks(arm, cfg, settings, c)
+    seeds = range(a.first_seed, a.first_seed + a.seeds)
+    v = np.stack([checks.with_noise_seed(k)(stacked) for k in seeds])  # (seeds, 1 + files, rows, nj)
+    rmax = settings.guard_rise_max
+    print(f"paired against the defaults, sensor-noise seeds {seeds[0]}-{seeds[-1]}: rise = file / defaults - 1 on the "
+          f"same seed [%]; guard bound per joint {100 * rmax:g} %")
+    for i, f in enumerate(a.gains, 1):
+        rise = 100 * (v[:, i] / v[:, 0] - 1)  # (seeds, rows, nj)
+        mean_rise = 100 * (v[:, i].mean(-1) / v[:, 0].mean(-1) - 1)  # (seeds, rows)
+        ok = np.all(rise <= 100 * max(rmax, 1e-9), axis=(1, 2)) & np.all(mean_rise <= 1e-7, axis=1)
+        mean_ok = (np.all(v[:, i].mean(0) <= v[:, 0].mean(0) * (1 + max(rmax, 1e-9)))
+                   and np.all(v[:, i].mean((0, 2)) <= v[:, 0].mean((0, 2)) * (1 + 1e-9)))
+        print(f"{f}: the rows' verdict passes on {int(ok.sum())} of {a.seeds} seeds one by one "
+              f"(seed {seeds[0]}: {'pass' if ok[0] else 'fail'}); on their mean: {'pass' if mean_ok else 'fail'}")
+        print(f"  {'row':>20}  {'mean over joints: first / min / max':>36}   per joint, first seed [min, max]")
+        for r, (name, metric) in enumerate(checks.rows):
+            m = mean_rise[:, r]
+            joints = " ".join(f"{rise[0, r, j]:+6.1f}[{rise[:, r, j].min():+.1f},{rise[:, r, j].max():+.1f}]"
+                              for j in range(arm.nj))
+            print(f"  {name + ' ' + metric:>20}  {m[0]:+11.2f} / {m.min():+6.2f} / {m.max():+6.2f}          {joints}")
 
 
 if __name__ == "__main__":

@@ -63,12 +63,13 @@ def closed_loop_evaluate(arm, cfg: dict, settings: TuneSettings, stage: Stage, c
 class NamedChecks:
     """What the guard also scores (each row's mean no worse, each joint within tune.guard_rise_max):
     each named scenario's J_e and, for one with a disturbance, Table 2's M_p, M_p-p and M_a (in
-    J_e's error convention), as train.simulate computes them at the scenario's own horizon with
-    noise seed 0. Not in the paper: J_e barely sees the disturbance's onset peak (on Table 2's
-    scenario 85 % of it is J3, the last 0.1 s), and a set with a lower J_e there raised joint 3's
-    M_p 25 %.
+    J_e's error convention), as train.simulate computes them at the scenario's own horizon, each
+    the mean over sensor-noise seeds 0 .. tune.guard_noise_seeds - 1. Not in the paper: J_e barely
+    sees the disturbance's onset peak (on Table 2's scenario 85 % of it is J3, the last 0.1 s), and
+    a set with a lower J_e there raised joint 3's M_p 25 %. Several seeds because M_p, a peak, moves
+    with the noise: a set kept on seed 0 alone passed the rows on 3 of seeds 0-7.
     `rows`: (scenario, metric) per row; called with params of (P, nj) leaves -> (P, rows, nj),
-    inf where diverged."""
+    inf where any seed diverged."""
 
     def __init__(self, arm, cfg: dict, settings: TuneSettings, controller: str, actuator=None):
         from drsmc_jax import evaluate
@@ -86,17 +87,17 @@ class NamedChecks:
             self._runs.append((jax.jit(jax.vmap(run, in_axes=(0, None))), spec, metrics))
             rows += [(name, "J_e")] + [(name, m) for m in metrics]
         self.rows = tuple(rows)
-        self._scenarios = self._draw(0)
+        self._draws = [self._draw(k) for k in range(settings.guard_noise_seeds)]
 
     def _draw(self, seed: int) -> list:
         from drsmc_jax.config import scenario_from_config
         return [scenario_from_config(self._cfg, n, self._arm, jax.random.PRNGKey(seed))[0] for n in self._names]
 
     def with_noise_seed(self, seed: int) -> "NamedChecks":
-        """The same checks (the same compiled rollouts) on sensor-noise seed `seed`."""
+        """The same checks (the same compiled rollouts) on sensor-noise seed `seed` alone."""
         import copy
         out = copy.copy(self)
-        out._scenarios = self._draw(seed)
+        out._draws = [self._draw(seed)]
         return out
 
     def __call__(self, params) -> np.ndarray:
@@ -106,8 +107,11 @@ class NamedChecks:
         return np.concatenate([self._score(b) for b in batches])[:P]
 
     def _score(self, params) -> np.ndarray:
+        return np.mean([self._score_draw(params, d) for d in self._draws], axis=0)
+
+    def _score_draw(self, params, draw) -> np.ndarray:
         arm, rows = self._arm, []
-        for (f, spec, metrics), sc in zip(self._runs, self._scenarios):
+        for (f, spec, metrics), sc in zip(self._runs, draw):
             tr = f(params, sc)
             J, _ = objectives.law_objective(tr, arm.dt, self._w, np.asarray(arm.rated_torque))
             m = self._evaluate.scenario_metrics(tr, spec, arm.dt, self._w.errors) if metrics else {}

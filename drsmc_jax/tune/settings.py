@@ -70,6 +70,7 @@ class TuneSettings:
     guard_pool: int  # further validation-ranked sets the named guard scores beside the pick
     guard_shrinks: tuple  # the pick moved back toward the start by these factors, also scored there
     guard_rise_max: float  # the most one joint of a named row may rise (relative), each row's mean no worse
+    guard_noise_seeds: int  # the named rows are means over sensor-noise seeds 0 .. this - 1
 
     def eso_floor(self, controller: str) -> float:
         """The observer floor of `controller` (beta3 / beta2, rad/s; 0: none)."""
@@ -105,7 +106,8 @@ def settings_from_config(cfg: dict) -> TuneSettings:
             eso_dist_bw_min=tuple((str(k), float(v)) for k, v in t["eso_dist_bw_min"].items()),
             optimizer=str(t["optimizer"]), cma_std=float(t["cma_std"]),
             guard_scenarios=tuple(str(n) for n in t["guard_scenarios"]), guard_pool=int(t["guard_pool"]),
-            guard_shrinks=tuple(float(a) for a in t["guard_shrinks"]), guard_rise_max=float(t["guard_rise_max"]))
+            guard_shrinks=tuple(float(a) for a in t["guard_shrinks"]), guard_rise_max=float(t["guard_rise_max"]),
+            guard_noise_seeds=int(t["guard_noise_seeds"]))
         objectives.check_errors(s.law_w)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"config [tune]: {exc}") from exc
@@ -128,6 +130,8 @@ def settings_from_config(cfg: dict) -> TuneSettings:
         raise ConfigError(f"config field 'tune.guard_pool' must be >= 0, got {s.guard_pool}")
     if not all(0 < a < 1 for a in s.guard_shrinks):
         raise ConfigError(f"config field 'tune.guard_shrinks' must hold factors in (0, 1), got {list(s.guard_shrinks)}")
+    if s.guard_noise_seeds < 1:
+        raise ConfigError(f"config field 'tune.guard_noise_seeds' must be >= 1, got {s.guard_noise_seeds}")
     if not 0 <= s.guard_rise_max < 1:
         raise ConfigError(f"config field 'tune.guard_rise_max' must be in [0, 1), got {s.guard_rise_max}")
     for n in s.guard_scenarios:
