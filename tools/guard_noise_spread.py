@@ -3,10 +3,11 @@
     python tools/guard_noise_spread.py [--seeds 8] [--controllers drsmc,pid,smc,ladrc] [--set k=v ...]
     python tools/guard_noise_spread.py --controllers drsmc --gains A.json [B.json ...]
 
-The guard scores its rows on noise seed 0 alone. The first form prints each row's spread at the
-defaults; the second the paired question the guard asks: each file's rise over the defaults on
-the same noise seed, per seed, and whether the guard's verdict on the rows (each row's mean no
-worse, each joint within tune.guard_rise_max) holds on every seed (README, 'Named guard scenarios').
+The guard scores each row as its mean over noise seeds 0 .. tune.guard_noise_seeds - 1. The
+first form prints each row's spread at the defaults; the second the paired question the guard
+asks: each file's rise over the defaults on the same noise seed, per seed, and whether the
+guard's verdict on the rows (each row's mean no worse, each joint within tune.guard_rise_max)
+holds on each seed and on the seeds' mean (README, 'Named guard scenarios').
 """
 from __future__ import annotations
 
