@@ -164,8 +164,10 @@ def test_named_guard_scenarios_score_the_start_as_simulate_runs_it(tmp_path, arm
              "scenario.disturbance.horizon_s=1.0", "tune.guard_noise_seeds=2"]
     sets = sum([["--set", s] for s in TINY + extra], [])
     tune_controller.main(["--controller", "pid", "--out", str(tmp_path), "--no-progress"] + sets)
-    cl = json.loads((tmp_path / "pid.json").read_text())["objective"]["closed_loop"]["guard_scenarios"]
+    closed = json.loads((tmp_path / "pid.json").read_text())["objective"]["closed_loop"]
+    cl = closed["guard_scenarios"]
     assert set(cl["square"]) == {"J_e"} and set(cl["disturbance"]) == {"J_e", "M_p", "M_pp", "M_a"}
+    assert closed["guard_noise_seeds"] == 2
     cfg = cfglib.load_config(overrides=TINY + extra)
     s = tune.settings_from_config(cfg)
     for rows in cl.values():  # the guard's rule: each row's mean no worse, each joint within the bound

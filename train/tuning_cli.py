@@ -98,7 +98,8 @@ def write_result(out, tag: str, controller: str, label: str, arm, cfg, settings,
             checks.setdefault(n, {})[m] = {"start_per_joint": evaluate.display_value(m, c0[i]).tolist(),
                                            "tuned_per_joint": evaluate.display_value(m, c1[i]).tolist(),
                                            "unit": evaluate.UNITS.get(m, "1")}
-        print(f"guard scenarios ({settings.law_w.errors} errors; mean over joints, start -> kept; no row's mean "
+        print(f"guard scenarios ({settings.law_w.errors} errors; mean over joints and noise seeds "
+              f"0-{settings.guard_noise_seeds - 1}, start -> kept; no row's mean "
               f"may be worse, nor any joint by more than {settings.guard_rise_max:.0%}): " + ", ".join(
                   f"{n} {m} {np.mean(v['start_per_joint']):.5g} -> {np.mean(v['tuned_per_joint']):.5g}"
                   for n, rows in checks.items() for m, v in rows.items()))
@@ -110,7 +111,8 @@ def write_result(out, tag: str, controller: str, label: str, arm, cfg, settings,
                  "closed_loop": {"name": "J_e", "errors": settings.law_w.errors, "kept": g.label,
                                  "start_per_joint": g.J_start.tolist(), "tuned_per_joint": g.J_kept.tolist(),
                                  "candidates": {k: v.tolist() for k, v in g.table.items()},
-                                 "guard_scenarios": checks}}
+                                 "guard_scenarios": checks,
+                                 "guard_noise_seeds": settings.guard_noise_seeds if checks else None}}
     path = save_gains(pathlib.Path(out) / f"{tag}.json", ctrl, tuned, arm.joint_names, objective=objective,
                       meta=meta)
     print(f"wrote {path}")
