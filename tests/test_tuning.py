@@ -17,7 +17,8 @@ from drsmc_jax.loop import make_rollout, stack_scenarios
 
 TINY = ["tune.population=8", "tune.islands=2", "tune.elite=1", "tune.generations=4", "tune.migration_interval=2",
         "tune.horizon_s=0.5", "tune.n_scenarios=2", "tune.n_val_scenarios=3", "tune.checkpoint_every=2",
-        "tune.law_weights.T0=0.2", "tune.law_weights.dT=0.1"]
+        "tune.law_weights.T0=0.2", "tune.law_weights.dT=0.1",
+        "tune.guard_noise_seeds=1"]  # the named rows over seeds have their own test
 # the ESO stage replays recorded data (no plant per candidate): a larger budget is cheap
 ESO_BUDGET = TINY + ["tune.population=24", "tune.generations=6"]
 DT = 1e-3
