@@ -38,13 +38,14 @@ def main(argv=None):
         raise SystemExit("tune.guard_scenarios is empty: nothing to measure")
     if a.gains:
         return paired(a, cfg, arm, settings)
-    print(f"named guard rows at the defaults over sensor-noise seeds 0-{a.seeds - 1}: "
-          "(max - min) / seed 0's value, per joint [%]")
+    seeds = range(a.first_seed, a.first_seed + a.seeds)
+    print(f"named guard rows at the defaults over sensor-noise seeds {seeds[0]}-{seeds[-1]}: "
+          f"(max - min) / seed {seeds[0]}'s value, per joint [%]")
     for c in a.controllers.split(","):
         checks = NamedChecks(arm, cfg, settings, c)
         p1 = jax.tree_util.tree_map(lambda v: np.asarray(v)[None],
                                     cfglib.default_gains(cfg, controllers.make(c, arm), arm.nj, arm))
-        v = np.stack([checks.with_noise_seed(k)(p1)[0] for k in range(a.seeds)])  # (seeds, rows, nj)
+        v = np.stack([checks.with_noise_seed(k)(p1)[0] for k in seeds])  # (seeds, rows, nj)
         spread = 100 * (v.max(0) - v.min(0)) / v[0]
         print(c)
         for (name, metric), row in zip(checks.rows, spread):
