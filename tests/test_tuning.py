@@ -178,7 +178,7 @@ def test_named_guard_scenarios_score_the_start_as_simulate_runs_it(tmp_path, arm
     # each row is the mean over noise seeds 0 and 1. The start's J_e on the square, from the
     # in-scan reducer (the guard scores the stored trace)
     ctrl = controllers.make("pid", arm)
-    H = cfglib.scenario_from_config(cfg, "square", arm, jax.random.PRNGKey(0))[1]
+    H = cfglib.scenario_spec(cfg, "square").horizon(arm.dt)
     red = objectives.law_reducer(arm.dt, H, s.law_w, u_scale=np.asarray(arm.rated_torque))
     run = jax.jit(make_rollout(arm, ctrl, H, sensor=cfglib.sensor_from_config(cfg), reducer=red))
     Js = []

@@ -19,6 +19,7 @@ import numpy as np
 
 from drsmc_jax import config as cfglib, controllers, tune
 from drsmc_jax.tune.api import NamedChecks
+from drsmc_jax.tune.selection import rows_pass
 
 
 def main(argv=None):
@@ -69,9 +70,8 @@ def paired(a, cfg, arm, settings):
     for i, f in enumerate(a.gains, 1):
         rise = 100 * (v[:, i] / v[:, 0] - 1)  # (seeds, rows, nj)
         mean_rise = 100 * (v[:, i].mean(-1) / v[:, 0].mean(-1) - 1)  # (seeds, rows)
-        ok = np.all(rise <= 100 * max(rmax, 1e-9), axis=(1, 2)) & np.all(mean_rise <= 1e-7, axis=1)
-        mean_ok = (np.all(v[:, i].mean(0) <= v[:, 0].mean(0) * (1 + max(rmax, 1e-9)))
-                   and np.all(v[:, i].mean((0, 2)) <= v[:, 0].mean((0, 2)) * (1 + 1e-9)))
+        ok = rows_pass(v[:, i], v[:, 0], rmax)  # (seeds,): the guard's rule on each seed
+        mean_ok = bool(rows_pass(v[:, i].mean(0), v[:, 0].mean(0), rmax))
         print(f"{f}: the rows' verdict passes on {int(ok.sum())} of {a.seeds} seeds one by one "
               f"(seed {seeds[0]}: {'pass' if ok[0] else 'fail'}); on their mean: {'pass' if mean_ok else 'fail'}")
         print(f"  {'row':>20}  {'mean over joints: first / min / max':>36}   per joint, first seed [min, max]")

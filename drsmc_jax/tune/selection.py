@@ -89,6 +89,14 @@ def alternatives(pool, score, start_genes, pick, *, n: int, shrinks=()) -> dict:
     return out
 
 
+def rows_pass(C, C0, rise_max: float) -> np.ndarray:
+    """The named rows' rule: (..., rows, nj) against the start's (broadcast): True where each row's
+    mean over joints is no worse and no joint rises by more than `rise_max` (relative; 0: none)."""
+    C, C0 = np.asarray(C), np.asarray(C0)
+    return (np.all(C <= C0 * (1 + max(rise_max, 1e-9)), axis=(-2, -1))
+            & np.all(C.mean(-1) <= C0.mean(-1) * (1 + 1e-9), axis=-1))
+
+
 def _stack(params_list):
     return jax.tree_util.tree_map(lambda *v: jnp.stack([jnp.asarray(x) for x in v]), *params_list)
 
@@ -148,8 +156,7 @@ def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None, extra
         # departure from a strict per-joint rule (measured, results/tuning_seeds/notes.md): on the
         # coupled arm no DRSMC set of three GA seeds held all 30 rows x joints, while sets that
         # improve every row's mean traded a few per cent on one joint
-        ok &= np.all(C <= C[0] * (1 + max(rise_max, 1e-9)), axis=(1, 2))
-        ok &= np.all(C.mean(-1) <= C[0].mean(-1) * (1 + 1e-9), axis=1)
+        ok &= rows_pass(C, C[0], rise_max)
     score = np.where(ok, log_score(J), np.inf)
     i = int(np.argmin(score)) if np.any(np.isfinite(score)) else 0
     rows = None if C is None else getattr(checks, "rows", tuple(("check", str(r)) for r in range(C.shape[1])))
