@@ -169,6 +169,11 @@ def test_named_guard_scenarios_score_the_start_as_simulate_runs_it(tmp_path, arm
     cl = closed["guard_scenarios"]
     assert set(cl["square"]) == {"J_e"} and set(cl["disturbance"]) == {"J_e", "M_p", "M_pp", "M_a"}
     assert closed["guard_noise_seeds"] == 2
+    # why each other set was refused, for the user who reads "kept the start"
+    assert set(closed["refused"]) == set(closed["candidates"]) - {"start"} and closed["refused"]
+    assert closed["kept"] == "start" or closed["refused"][closed["kept"]] is None
+    for why in closed["refused"].values():
+        assert why is None or why.startswith(("validation J_e worse on joint", "square ", "disturbance ")), why
     cfg = cfglib.load_config(overrides=TINY + extra)
     s = tune.settings_from_config(cfg)
     for rows in cl.values():  # the guard's rule: each row's mean no worse, each joint within the bound
@@ -334,6 +339,7 @@ def test_guard_never_returns_worse_than_the_start_on_any_joint():
     assert g.label == "tuned" and np.all(np.asarray(g.params.law.beta1) == 2.0)
     g = tune.guard(evaluate, start, {"tuned": cbase.replace(tuned, beta1=jnp.array([9.0, 9.0, 9.0]))}, ("beta1",))
     assert g.label == "start"
+    assert g.refused["tuned"] == "validation J_e worse on joint 1 +9900.0 %, joint 2 +9900.0 %, joint 3 +9900.0 %"
 
     def coupled(p):  # joints coupled: a mix that helps each joint alone hurts joint 0 as a whole
         b = np.asarray(p.law.beta1)
@@ -385,9 +391,12 @@ def test_named_rows_bound_each_joint_and_each_rows_mean():
     def one(v):
         return cbase.replace(start, beta1=jnp.full(3, v))
 
+    why = {(2.0, 0.0): "check 0: joint 2 +3.0 % (more than 0%)", (3.0, 0.05): "check 0: joint 2 +8.0 % (more than 5%)",
+           (4.0, 0.05): "check 0: mean over joints +4.0 %"}
     for v, rise, kept in [(2.0, 0.05, True), (2.0, 0.0, False), (3.0, 0.05, False), (4.0, 0.05, False)]:
         g = tune.guard(evaluate, start, {"tuned": one(v)}, checks=checks, rise_max=rise)
         assert (g.label == "tuned") == kept, (v, rise)
+        assert g.refused["start"] is None and g.refused["tuned"] == why.get((v, rise)), (v, rise)
     # an extra set is scored beside the candidates (not mixed) and kept when it alone qualifies
     g = tune.guard(evaluate, start, {"tuned": one(3.0)}, ("beta1",), checks=checks, extra={"alt": one(2.0)},
                    rise_max=0.05)

@@ -103,6 +103,12 @@ def write_result(out, tag: str, controller: str, label: str, arm, cfg, settings,
               f"may be worse, nor any joint by more than {settings.guard_rise_max:.0%}): " + ", ".join(
                   f"{n} {m} {np.mean(v['start_per_joint']):.5g} -> {np.mean(v['tuned_per_joint']):.5g}"
                   for n, rows in checks.items() for m, v in rows.items()))
+    others = {k: v for k, v in (g.refused or {}).items() if k not in ("start", g.label)}
+    if others:  # so a user who sees "kept the start" can tell what the search found and why it was refused
+        print(f"the other sets scored beside the start (kept: {g.label}):")
+        for k, v in others.items():
+            print(f"  {k}: " + ("qualified; the kept set scores better on the validation scenarios (sum of log J_e)"
+                                if v is None else f"refused: {v}"))
     meta = {"config": cfg, "seed": settings.seed, "stage": tag, "generations": settings.ga.generations,
             "population": settings.ga.population, "seconds": res.seconds, "evals_per_s": res.evals_per_s,
             "tuned_fields": list(stage.space.names), **(extra_meta or {})}
@@ -112,6 +118,7 @@ def write_result(out, tag: str, controller: str, label: str, arm, cfg, settings,
                                  "start_per_joint": g.J_start.tolist(), "tuned_per_joint": g.J_kept.tolist(),
                                  "candidates": {k: v.tolist() for k, v in g.table.items()},
                                  "guard_scenarios": checks,
+                                 "refused": {k: v for k, v in (g.refused or {}).items() if k != "start"},
                                  "guard_noise_seeds": settings.guard_noise_seeds if checks else None}}
     path = save_gains(pathlib.Path(out) / f"{tag}.json", ctrl, tuned, arm.joint_names, objective=objective,
                       meta=meta)

@@ -97,6 +97,42 @@ def rows_pass(C, C0, rise_max: float) -> np.ndarray:
             & np.all(C.mean(-1) <= C0.mean(-1) * (1 + 1e-9), axis=-1))
 
 
+def _pct(a: float, b: float, bound: float | None = None) -> str:
+    if not np.isfinite(a):
+        return "non-finite"
+    if b == 0 or not np.isfinite(b):
+        return f"{a:.4g} against {b:.4g}"
+    p = (a - b) / abs(b) * 100
+    # two decimals where one would read as the bound itself ("+5.0 % (more than 5%)")
+    return f"{p:+.2f} %" if bound is not None and round(p, 1) == round(bound * 100, 1) else f"{p:+.1f} %"
+
+
+def refusal(J, J0, C=None, C0=None, rows=None, rise_max: float = 0.0) -> str | None:
+    """Why the guard refuses a set, in the user's words; None where it qualifies. J, J0: (nj,)
+    validation J_e of the set and of the start; C, C0: (rows, nj) on the named rows, `rows` their
+    names ((scenario, metric) pairs). The decision is the guard's: every validation joint no
+    worse, and `rows_pass`."""
+    J, J0 = np.asarray(J, float), np.asarray(J0, float)
+    parts = []
+    worse = np.flatnonzero(~(J <= J0 * (1 + 1e-9)))
+    if worse.size:
+        parts.append("validation J_e worse on " + ", ".join(f"joint {j + 1} {_pct(J[j], J0[j])}" for j in worse))
+    if C is not None and not rows_pass(C, C0, rise_max):
+        C, C0 = np.asarray(C, float), np.asarray(C0, float)
+        for r in range(C.shape[0]):
+            bits = []
+            m, m0 = C[r].mean(), C0[r].mean()
+            if not m <= m0 * (1 + 1e-9):
+                bits.append(f"mean over joints {_pct(m, m0)}")
+            over = np.flatnonzero(~(C[r] <= C0[r] * (1 + max(rise_max, 1e-9))))
+            if over.size:
+                bits.append(", ".join(f"joint {j + 1} {_pct(C[r, j], C0[r, j], rise_max)}" for j in over)
+                            + f" (more than {rise_max:.0%})")
+            if bits:
+                parts.append(f"{' '.join(rows[r]) if rows else f'row {r}'}: " + ", ".join(bits))
+    return "; ".join(parts) or None
+
+
 def _stack(params_list):
     return jax.tree_util.tree_map(lambda *v: jnp.stack([jnp.asarray(x) for x in v]), *params_list)
 
@@ -109,6 +145,7 @@ class GuardResult(NamedTuple):
     table: dict  # label -> (nj,) J_e of every candidate scored
     checks: dict | None = None  # label -> (C, nj) on the named guard scenarios' rows (None: none)
     check_rows: tuple | None = None  # what each of those C rows is (checks.rows, e.g. ("square", "J_e"))
+    refused: dict | None = None  # label -> why the guard refused it (`refusal`), None where it qualified
 
 
 def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None, extra: dict | None = None,
@@ -160,5 +197,7 @@ def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None, extra
     score = np.where(ok, log_score(J), np.inf)
     i = int(np.argmin(score)) if np.any(np.isfinite(score)) else 0
     rows = None if C is None else getattr(checks, "rows", tuple(("check", str(r)) for r in range(C.shape[1])))
+    refused = {lab: refusal(J[k], J[0], None if C is None else C[k], None if C is None else C[0], rows, rise_max)
+               for k, lab in enumerate(labels)}
     return GuardResult(plist[i], labels[i], J[0], J[i], dict(zip(labels, J)),
-                       None if C is None else dict(zip(labels, C)), rows)
+                       None if C is None else dict(zip(labels, C)), rows, refused)
