@@ -174,6 +174,13 @@ def test_named_guard_scenarios_score_the_start_as_simulate_runs_it(tmp_path, arm
     assert closed["kept"] == "start" or closed["refused"][closed["kept"]] is None
     for why in closed["refused"].values():
         assert why is None or why.startswith(("validation J_e worse on joint", "square ", "disturbance ")), why
+    pick = next(iter(closed["refused"]))  # the search's own pick, written beside the result when refused
+    refused_file = tmp_path / "pid_refused_pick.json"
+    assert refused_file.is_file() == (closed["refused"][pick] is not None), pick
+    if refused_file.is_file():
+        doc = json.loads(refused_file.read_text())
+        assert doc["objective"]["refused_by_guard"] == closed["refused"][pick] and doc["meta"]["refused_pick"]
+        load_gains(refused_file, controllers.make("pid", arm), arm)
     cfg = cfglib.load_config(overrides=TINY + extra)
     s = tune.settings_from_config(cfg)
     for rows in cl.values():  # the guard's rule: each row's mean no worse, each joint within the bound

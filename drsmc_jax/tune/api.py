@@ -153,8 +153,10 @@ def tune(stage: Stage, settings: TuneSettings, *, start, nj: int, closed_loop: C
         return TuneResult(start, None, None, None, res, None, True)
     pool, score = ranked(stage, res, start_genes=seed)
     genes = pool[0]
-    candidates = {"GA pick" if settings.optimizer == "ga" else f"{settings.optimizer.upper()} pick":
-                  stage_params(stage, genes)}
+    pick = "GA pick" if settings.optimizer == "ga" else f"{settings.optimizer.upper()} pick"
+    if np.array_equal(genes, seed):  # no set of the search beat the start on every validation joint
+        pick += " (the start's own genes)"
+    candidates = {pick: stage_params(stage, genes)}
     refined = None
     if settings.refine_steps > 0:
         g2, l0, l1 = refine(stage, genes, settings, progress=progress)

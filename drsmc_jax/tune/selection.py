@@ -104,6 +104,8 @@ def _pct(a: float, b: float, bound: float | None = None) -> str:
         return f"{a:.4g} against {b:.4g}"
     p = (a - b) / abs(b) * 100
     # two decimals where one would read as the bound itself ("+5.0 % (more than 5%)")
+    if abs(p) < 0.05:  # round-off, e.g. the start's gains decoded from its genes
+        return f"{p:+.1e} %"
     return f"{p:+.2f} %" if bound is not None and round(p, 1) == round(bound * 100, 1) else f"{p:+.1f} %"
 
 
@@ -146,6 +148,7 @@ class GuardResult(NamedTuple):
     checks: dict | None = None  # label -> (C, nj) on the named guard scenarios' rows (None: none)
     check_rows: tuple | None = None  # what each of those C rows is (checks.rows, e.g. ("square", "J_e"))
     refused: dict | None = None  # label -> why the guard refused it (`refusal`), None where it qualified
+    sets: dict | None = None  # label -> the params scored under it ((nj,) leaves)
 
 
 def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None, extra: dict | None = None,
@@ -200,4 +203,4 @@ def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None, extra
     refused = {lab: refusal(J[k], J[0], None if C is None else C[k], None if C is None else C[0], rows, rise_max)
                for k, lab in enumerate(labels)}
     return GuardResult(plist[i], labels[i], J[0], J[i], dict(zip(labels, J)),
-                       None if C is None else dict(zip(labels, C)), rows, refused)
+                       None if C is None else dict(zip(labels, C)), rows, refused, dict(zip(labels, plist)))
