@@ -244,6 +244,27 @@ def test_diverged_and_infeasible_candidates_score_inf(arm):
     assert np.all(np.isfinite(F[0])) and np.all(np.isinf(F[1])) and np.isinf(F[2, 1]) and np.isfinite(F[2, 0])
 
 
+def test_relative_law_score_is_each_draws_j_e_over_the_starts(arm):
+    # one draw per candidate, so the relative fitness is the plain one's ratio on that same draw
+    one = TINY + ["tune.n_scenarios=1"]
+    stages = {}
+    for mode in ("mean", "relative"):
+        cfg = cfglib.load_config(overrides=one + [f"tune.law_train_score={mode}"])
+        stages[mode] = tune.law_stage(arm, cfg, "pid", tune.settings_from_config(cfg))
+    st = stages["mean"]
+    other = cbase.replace(st.base, kp=st.base.law.kp * 1.2, kd=st.base.law.kd * 0.8)
+    genes = jnp.stack([jnp.asarray(tune.encode(st.space, p)) for p in (st.base, other)])
+    F, R = (np.asarray(stages[m].fitness(genes, jax.random.PRNGKey(3))) for m in ("mean", "relative"))
+    assert np.all(np.isfinite(F)) and not np.allclose(F[1], F[0], rtol=1e-3)
+    np.testing.assert_allclose(R[0], 1.0, rtol=1e-4)
+    np.testing.assert_allclose(R[1], F[1] / F[0], rtol=1e-4)
+    # the validation draws score plain J_e either way, so the guard judges what the robot does
+    params = jax.tree_util.tree_map(lambda v: jnp.asarray(v)[None], other)
+    np.testing.assert_allclose(stages["relative"].evaluate(params), st.evaluate(params), rtol=1e-6)
+    with pytest.raises(cfglib.ConfigError, match="tune\\.law_train_score"):
+        tune.settings_from_config(cfglib.load_config(overrides=["tune.law_train_score=median"]))
+
+
 def test_gradient_refinement_matches_fd_and_descends(arm):
     cfg = cfglib.load_config(overrides=TINY + ["tune.horizon_s=0.25", "tune.refine_steps=3", "tune.refine_scenarios=1",
                                                "tune.refine_lr=0.02"])

@@ -12,6 +12,9 @@ from drsmc_jax.config import ConfigError
 from drsmc_jax.loop import Scenario
 
 
+LAW_TRAIN_SCORES = ("mean", "relative")
+
+
 class TrainDist(NamedTuple):
     """[tune.train]: the training scenarios' ranges."""
     amp_deg: tuple  # (lo, hi) [deg]
@@ -71,6 +74,7 @@ class TuneSettings:
     guard_shrinks: tuple  # the pick moved back toward the start by these factors, also scored there
     guard_rise_max: float  # the most one joint of a named row may rise (relative), each row's mean no worse
     guard_noise_seeds: int  # the named rows are means over sensor-noise seeds 0 .. this - 1
+    law_train_score: str  # the law stage's fitness over draws: "mean" (J_e) or "relative" (J_e / start's)
 
     def eso_floor(self, controller: str) -> float:
         """The observer floor of `controller` (beta3 / beta2, rad/s; 0: none)."""
@@ -107,7 +111,7 @@ def settings_from_config(cfg: dict) -> TuneSettings:
             optimizer=str(t["optimizer"]), cma_std=float(t["cma_std"]),
             guard_scenarios=tuple(str(n) for n in t["guard_scenarios"]), guard_pool=int(t["guard_pool"]),
             guard_shrinks=tuple(float(a) for a in t["guard_shrinks"]), guard_rise_max=float(t["guard_rise_max"]),
-            guard_noise_seeds=int(t["guard_noise_seeds"]))
+            guard_noise_seeds=int(t["guard_noise_seeds"]), law_train_score=str(t["law_train_score"]))
         objectives.check_errors(s.law_w)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"config [tune]: {exc}") from exc
@@ -130,6 +134,9 @@ def settings_from_config(cfg: dict) -> TuneSettings:
         raise ConfigError(f"config field 'tune.guard_pool' must be >= 0, got {s.guard_pool}")
     if not all(0 < a < 1 for a in s.guard_shrinks):
         raise ConfigError(f"config field 'tune.guard_shrinks' must hold factors in (0, 1), got {list(s.guard_shrinks)}")
+    if s.law_train_score not in LAW_TRAIN_SCORES:
+        raise ConfigError(f"config field 'tune.law_train_score' must be one of {list(LAW_TRAIN_SCORES)}, "
+                          f"got {s.law_train_score!r}")
     if s.guard_noise_seeds < 1:
         raise ConfigError(f"config field 'tune.guard_noise_seeds' must be >= 1, got {s.guard_noise_seeds}")
     if not 0 <= s.guard_rise_max < 1:

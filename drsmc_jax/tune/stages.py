@@ -67,7 +67,7 @@ def fixed_batches(params, size: int = EVAL_BATCH):
     return P, [jax.tree_util.tree_map(lambda v: v[i:i + size], padded) for i in range(0, n, size)]
 
 
-def _scorers(draw, score, feasible, base, space: ga.Space, settings: TuneSettings, sharding):
+def _scorers(draw, score, feasible, base, space: ga.Space, settings: TuneSettings, sharding, train_score=None):
     """fitness(genes, key) on n_scenarios drawn from key (inf where `feasible` says no),
     and evaluate(params) on the fixed validation draw: the plain closed-loop score,
     so a guard compares what the robot does. The draw runs in its own jit, apart from
@@ -80,7 +80,12 @@ def _scorers(draw, score, feasible, base, space: ga.Space, settings: TuneSetting
         ok = feasible(params)
         return J if ok is None else jnp.where(ok, J, jnp.inf)
 
-    score_genes = distribute(chunked(lambda genes, d: masked(assemble(base, space, space.decode(genes)), d),
+    def masked_train(params, d):
+        J = (train_score or score)(params, d)
+        ok = feasible(params)
+        return J if ok is None else jnp.where(ok, J, jnp.inf)
+
+    score_genes = distribute(chunked(lambda genes, d: masked_train(assemble(base, space, space.decode(genes)), d),
                                      settings.eval_chunk), sharding)
     score_params = jax.jit(score)
     val_key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), 10 ** 6)
@@ -241,9 +246,20 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
         # many candidates x scenarios: vmap over scenarios inside, candidates outside
         batched = jax.vmap(jax.vmap(run, in_axes=(None, 0)), in_axes=(0, None))
 
-    def score(params, sc):
+    def per_draw(params, sc):
         (J, _), div = batched(params, sc)  # (P, S, nj), (P, S)
-        return jnp.where(div[..., None] | ~jnp.isfinite(J), jnp.inf, J).mean(1)
+        return jnp.where(div[..., None] | ~jnp.isfinite(J), jnp.inf, J)
+
+    def score(params, sc):
+        return per_draw(params, sc).mean(1)
+
+    base1 = jax.tree_util.tree_map(lambda v: jnp.asarray(v)[None], base)
+
+    def relative(params, sc):
+        # departure from Eq. 26 (tune.law_train_score = "relative"): each draw's J_e over the start's
+        # on the same draw, so no single hard draw carries the mean (results/tuning_seeds/notes.md)
+        r = per_draw(params, sc) / per_draw(base1, sc)
+        return jnp.where(jnp.isnan(r), jnp.inf, r).mean(1)
 
     # The observer floor guards tuning on the ideal plant, where J_e's effort term would trade the
     # observer for a quieter torque; with an actuator model in the loop its delay prices a fast
@@ -257,7 +273,8 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     def sample(key, S):
         return sample_scenarios(key, S, arm, q0, settings.train, settings.horizon_s)
 
-    fitness, evaluate = _scorers(sample, score, feasible, base, space, settings, sharding)
+    fitness, evaluate = _scorers(sample, score, feasible, base, space, settings, sharding,
+                                 relative if settings.law_train_score == "relative" else None)
 
     # gradient refinement: smooth surrogates, checkpointed scan
     if smooth or settings.refine_steps > 0:
