@@ -125,14 +125,17 @@ def write_result(out, tag: str, controller: str, label: str, arm, cfg, settings,
     print(f"wrote {path}")
     pick = next((k for k in (g.sets or {}) if k != "start"), None)  # the search's own pick, first after the start
     refused_path = pathlib.Path(out) / f"{tag}_refused_pick.json"
-    if pick is not None and g.refused.get(pick) is not None:
-        # what the search found, to simulate beside the kept gains (train.simulate --gains); never a result
-        save_gains(refused_path, ctrl, jax.tree_util.tree_map(np.asarray, g.sets[pick]), arm.joint_names,
-                   objective={"name": label, "refused_by_guard": g.refused[pick], "label": pick},
-                   meta={**meta, "refused_pick": True})
-        print(f"wrote {refused_path} (the refused {pick}, to inspect: python -m train.simulate --gains FILE)")
-    elif refused_path.is_file():
+    if refused_path.is_file():
         refused_path.unlink()  # a stale one from an earlier run in this folder
+    if pick is not None and g.refused.get(pick) is not None and "the start's own genes" not in pick:
+        # what the search found, to simulate beside the kept gains (train.simulate --gains); never a result
+        try:
+            save_gains(refused_path, ctrl, jax.tree_util.tree_map(np.asarray, g.sets[pick]), arm.joint_names,
+                       objective={"name": label, "refused_by_guard": g.refused[pick], "label": pick},
+                       meta={**meta, "refused_pick": True})
+            print(f"wrote {refused_path} (the refused {pick}, to inspect: python -m train.simulate --gains FILE)")
+        except GainsError as exc:  # the result above is written; this file is only a look inside
+            print(f"not writing the refused {pick}: {exc}")
     return {"path": str(path), "J_default": r.J_stage_start, "J_tuned": r.J_stage_kept, "params": r.params,
             "result": res, "guard": g}
 
