@@ -176,7 +176,7 @@ def test_named_guard_scenarios_score_the_start_as_simulate_runs_it(tmp_path, arm
         assert why is None or why.startswith(("validation J_e worse on joint", "square ", "disturbance ")), why
     pick = next(iter(closed["refused"]))  # the search's own pick, written beside the result when refused
     refused_file = tmp_path / "pid_refused_pick.json"
-    assert refused_file.is_file() == (closed["refused"][pick] is not None and "start's own genes" not in pick), pick
+    assert refused_file.is_file() == (closed["refused"][pick] is not None and not pick.endswith(tune.api.START_GENES)), pick
     if refused_file.is_file():
         doc = json.loads(refused_file.read_text())
         assert doc["objective"]["refused_by_guard"] == closed["refused"][pick] and doc["meta"]["refused_pick"]

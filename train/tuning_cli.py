@@ -127,7 +127,7 @@ def write_result(out, tag: str, controller: str, label: str, arm, cfg, settings,
     refused_path = pathlib.Path(out) / f"{tag}_refused_pick.json"
     if refused_path.is_file():
         refused_path.unlink()  # a stale one from an earlier run in this folder
-    if pick is not None and g.refused.get(pick) is not None and "the start's own genes" not in pick:
+    if pick is not None and g.refused.get(pick) is not None and not pick.endswith(tune.api.START_GENES):
         # what the search found, to simulate beside the kept gains (train.simulate --gains); never a result
         try:
             save_gains(refused_path, ctrl, jax.tree_util.tree_map(np.asarray, g.sets[pick]), arm.joint_names,

@@ -23,6 +23,7 @@ from drsmc_jax.tune.space import encode, stage_params
 from drsmc_jax.tune.stages import Stage, eso_stage, fixed_batches, law_stage
 
 HAS_ESO = ("ladrc", "drsmc")
+START_GENES = " (the start's own genes)"  # suffix of a pick label where the search found nothing better
 
 # settings that change how a run is computed or reported, not what the search finds
 NOT_RESULT = ("tune.checkpoint_every", "tune.eval_chunk", "tune.unroll", "tune.loop", "tune.refine_steps", "tune.refine_lr",
@@ -155,7 +156,7 @@ def tune(stage: Stage, settings: TuneSettings, *, start, nj: int, closed_loop: C
     genes = pool[0]
     pick = "GA pick" if settings.optimizer == "ga" else f"{settings.optimizer.upper()} pick"
     if np.array_equal(genes, seed):  # no set of the search beat the start on every validation joint
-        pick += " (the start's own genes)"
+        pick += START_GENES
     candidates = {pick: stage_params(stage, genes)}
     refined = None
     if settings.refine_steps > 0:

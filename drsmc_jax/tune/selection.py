@@ -56,7 +56,7 @@ def ranked(stage: Stage, result: GAResult, *, top: int = 8, hall: int = 16, star
     Jp = np.concatenate([score(assembled[None]), J], axis=0)  # (m + 1, nj)
     logsum = log_score(Jp)
     if start_genes is not None:
-        no_worse = np.all(Jp <= Jp[-1] * (1 + 1e-9), axis=1)  # pool[-1] is the start
+        no_worse = ~np.any(worse(Jp, Jp[-1]), axis=1)  # pool[-1] is the start
         logsum = np.where(no_worse, logsum, np.inf)
     order = np.argsort(logsum, kind="stable")  # ties: the first, as argmin
     return pool[order], logsum[order]
@@ -89,12 +89,23 @@ def alternatives(pool, score, start_genes, pick, *, n: int, shrinks=()) -> dict:
     return out
 
 
+def worse(J, J0) -> np.ndarray:
+    """Where J is worse than J0 beyond round-off (elementwise; the validation draws' rule)."""
+    return ~(np.asarray(J) <= np.asarray(J0) * (1 + 1e-9))
+
+
+def _row_failures(C, C0, rise_max: float):
+    """(..., rows, nj) against the start's: where each row's mean over joints is worse (..., rows),
+    and where a joint rises by more than `rise_max` (relative; 0: none) (..., rows, nj)."""
+    C, C0 = np.asarray(C), np.asarray(C0)
+    return worse(C.mean(-1), C0.mean(-1)), ~(C <= C0 * (1 + max(rise_max, 1e-9)))
+
+
 def rows_pass(C, C0, rise_max: float) -> np.ndarray:
     """The named rows' rule: (..., rows, nj) against the start's (broadcast): True where each row's
     mean over joints is no worse and no joint rises by more than `rise_max` (relative; 0: none)."""
-    C, C0 = np.asarray(C), np.asarray(C0)
-    return (np.all(C <= C0 * (1 + max(rise_max, 1e-9)), axis=(-2, -1))
-            & np.all(C.mean(-1) <= C0.mean(-1) * (1 + 1e-9), axis=-1))
+    mean_worse, joint_over = _row_failures(C, C0, rise_max)
+    return ~(np.any(mean_worse, axis=-1) | np.any(joint_over, axis=(-2, -1)))
 
 
 def _pct(a: float, b: float, bound: float | None = None) -> str:
@@ -116,17 +127,17 @@ def refusal(J, J0, C=None, C0=None, rows=None, rise_max: float = 0.0) -> str | N
     worse, and `rows_pass`."""
     J, J0 = np.asarray(J, float), np.asarray(J0, float)
     parts = []
-    worse = np.flatnonzero(~(J <= J0 * (1 + 1e-9)))
-    if worse.size:
-        parts.append("validation J_e worse on " + ", ".join(f"joint {j + 1} {_pct(J[j], J0[j])}" for j in worse))
-    if C is not None and not rows_pass(C, C0, rise_max):
+    bad = np.flatnonzero(worse(J, J0))
+    if bad.size:
+        parts.append("validation J_e worse on " + ", ".join(f"joint {j + 1} {_pct(J[j], J0[j])}" for j in bad))
+    if C is not None:
         C, C0 = np.asarray(C, float), np.asarray(C0, float)
+        mean_worse, joint_over = _row_failures(C, C0, rise_max)
         for r in range(C.shape[0]):
             bits = []
-            m, m0 = C[r].mean(), C0[r].mean()
-            if not m <= m0 * (1 + 1e-9):
-                bits.append(f"mean over joints {_pct(m, m0)}")
-            over = np.flatnonzero(~(C[r] <= C0[r] * (1 + max(rise_max, 1e-9))))
+            if mean_worse[r]:
+                bits.append(f"mean over joints {_pct(C[r].mean(), C0[r].mean())}")
+            over = np.flatnonzero(joint_over[r])
             if over.size:
                 bits.append(", ".join(f"joint {j + 1} {_pct(C[r, j], C0[r, j], rise_max)}" for j in over)
                             + f" (more than {rise_max:.0%})")
@@ -191,7 +202,7 @@ def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None, extra
                 C = np.concatenate([C, np.where(np.isfinite(Cm), Cm, np.inf)], 0)
             labels += list(mixes)
             plist += list(mixes.values())
-    ok = np.all(J <= J[0] * (1 + 1e-9), axis=1)  # the joints are coupled: every joint must hold
+    ok = ~np.any(worse(J, J[0]), axis=1)  # the joints are coupled: every joint must hold
     if C is not None:
         # departure from a strict per-joint rule (measured, results/tuning_seeds/notes.md): on the
         # coupled arm no DRSMC set of three GA seeds held all 30 rows x joints, while sets that

@@ -75,17 +75,14 @@ def _scorers(draw, score, feasible, base, space: ga.Space, settings: TuneSetting
     draw_train = jax.jit(lambda key: draw(key, settings.n_scenarios))
     draw_val = jax.jit(lambda key: draw(key, settings.n_val_scenarios))
 
+    train = train_score or score  # the GA's fitness; the validation draws always take `score`
+
     def masked(params, d):
-        J = score(params, d)
+        J = train(params, d)
         ok = feasible(params)
         return J if ok is None else jnp.where(ok, J, jnp.inf)
 
-    def masked_train(params, d):
-        J = (train_score or score)(params, d)
-        ok = feasible(params)
-        return J if ok is None else jnp.where(ok, J, jnp.inf)
-
-    score_genes = distribute(chunked(lambda genes, d: masked_train(assemble(base, space, space.decode(genes)), d),
+    score_genes = distribute(chunked(lambda genes, d: masked(assemble(base, space, space.decode(genes)), d),
                                      settings.eval_chunk), sharding)
     score_params = jax.jit(score)
     val_key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), 10 ** 6)
