@@ -265,6 +265,23 @@ def test_relative_law_score_is_each_draws_j_e_over_the_starts(arm):
         tune.settings_from_config(cfglib.load_config(overrides=["tune.law_train_score=median"]))
 
 
+def test_stratified_draws_carry_exactly_the_disturbed_share(arm):
+    q0 = np.zeros(arm.nj)
+    st = {m: tune.settings_from_config(cfglib.load_config(overrides=[f"tune.train.dist_draw={m}"]))
+          for m in ("random", "stratified")}
+    counts = {m: [] for m in st}
+    for k in range(12):
+        for m, s in st.items():
+            sc = tune.sample_scenarios(jax.random.PRNGKey(k), 4, arm, q0, s.train, s.horizon_s)
+            tq = np.asarray(sc.dist.tq)
+            assert np.all(tq >= 0) and np.all(tq <= s.train.dist_frac_max * np.asarray(arm.rated_torque) + 1e-9)
+            counts[m].append(int((tq.max(axis=1) > 0).sum()))
+    assert counts["stratified"] == [2] * 12  # dist_prob 0.5 of 4 draws, every key
+    assert len(set(counts["random"])) > 1  # the paper's random subset varies from draw to draw
+    with pytest.raises(cfglib.ConfigError, match="tune\\.train\\.dist_draw"):
+        tune.settings_from_config(cfglib.load_config(overrides=["tune.train.dist_draw=half"]))
+
+
 def test_gradient_refinement_matches_fd_and_descends(arm):
     cfg = cfglib.load_config(overrides=TINY + ["tune.horizon_s=0.25", "tune.refine_steps=3", "tune.refine_scenarios=1",
                                                "tune.refine_lr=0.02"])

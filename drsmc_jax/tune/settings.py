@@ -13,6 +13,7 @@ from drsmc_jax.loop import Scenario
 
 
 LAW_TRAIN_SCORES = ("mean", "relative")
+DIST_DRAWS = ("random", "stratified")
 
 
 class TrainDist(NamedTuple):
@@ -23,6 +24,8 @@ class TrainDist(NamedTuple):
     dist_prob: float  # share of scenarios with an Eq. 29 disturbance
     dist_frac_max: float  # its level, up to this fraction of rated torque
     dist_freq: tuple  # (lo, hi) [Hz]
+    dist_draw: str  # "random": each draw disturbed with probability dist_prob; "stratified": exactly
+    # round(dist_prob * S) of the S draws, so a small validation set cannot miss the disturbance
 
 
 def sample_scenarios(key, S: int, arm, q0, td: TrainDist, horizon_s: float) -> Scenario:
@@ -34,7 +37,10 @@ def sample_scenarios(key, S: int, arm, q0, td: TrainDist, horizon_s: float) -> S
     dtype = jnp.zeros(0).dtype
     ref = signals.random_references(kr, S, nj, td.amp_deg, td.freq, td.forms)
     ref = ref._replace(offset=ref.offset + jnp.asarray(q0, dtype))
-    on = jax.random.bernoulli(kd1, td.dist_prob, (S, 1))
+    if td.dist_draw == "stratified":
+        on = (jax.random.permutation(kd1, S) < round(td.dist_prob * S))[:, None]
+    else:
+        on = jax.random.bernoulli(kd1, td.dist_prob, (S, 1))
     frac = jax.random.uniform(kd2, (S, nj), dtype, 0.0, td.dist_frac_max)
     tq = jnp.where(on, frac, 0.0) * jnp.asarray(arm.rated_torque, dtype)
     fr = jax.random.uniform(kd3, (S, 1), dtype, *td.dist_freq) * jnp.ones((S, nj), dtype)
@@ -93,7 +99,7 @@ def settings_from_config(cfg: dict) -> TuneSettings:
         ga.check_config(gcfg)
         tr = t["train"]
         train = TrainDist(tuple(tr["amp_deg"]), tuple(tr["freq"]), tuple(tr["forms"]), float(tr["dist_prob"]),
-                          float(tr["dist_frac_max"]), tuple(tr["dist_freq"]))
+                          float(tr["dist_frac_max"]), tuple(tr["dist_freq"]), str(tr["dist_draw"]))
         for f in train.forms:
             if f not in signals.FORMS:
                 raise ValueError(f"tune.train.forms: unknown form {f!r}; choose from {sorted(signals.FORMS)}")
@@ -134,6 +140,9 @@ def settings_from_config(cfg: dict) -> TuneSettings:
         raise ConfigError(f"config field 'tune.guard_pool' must be >= 0, got {s.guard_pool}")
     if not all(0 < a < 1 for a in s.guard_shrinks):
         raise ConfigError(f"config field 'tune.guard_shrinks' must hold factors in (0, 1), got {list(s.guard_shrinks)}")
+    if s.train.dist_draw not in DIST_DRAWS:
+        raise ConfigError(f"config field 'tune.train.dist_draw' must be one of {list(DIST_DRAWS)}, "
+                          f"got {s.train.dist_draw!r}")
     if s.law_train_score not in LAW_TRAIN_SCORES:
         raise ConfigError(f"config field 'tune.law_train_score' must be one of {list(LAW_TRAIN_SCORES)}, "
                           f"got {s.law_train_score!r}")
