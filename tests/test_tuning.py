@@ -161,19 +161,21 @@ def test_tune_controller_small_budget_beats_defaults(tmp_path):
 
 def test_named_guard_scenarios_score_the_start_as_simulate_runs_it(tmp_path, arm):
     from train import simulate, tune_controller
-    extra = ['tune.guard_scenarios=["square", "disturbance"]', "scenario.square.horizon_s=0.5",
-             "scenario.disturbance.horizon_s=1.0", "tune.guard_noise_seeds=2"]
+    # square and sine share a horizon, so they share one compiled rollout: each keeps its own row
+    extra = ['tune.guard_scenarios=["square", "sine", "disturbance"]', "scenario.square.horizon_s=0.5",
+             "scenario.sine.horizon_s=0.5", "scenario.disturbance.horizon_s=1.0", "tune.guard_noise_seeds=2"]
     sets = sum([["--set", s] for s in TINY + extra], [])
     tune_controller.main(["--controller", "pid", "--out", str(tmp_path), "--no-progress"] + sets)
     closed = json.loads((tmp_path / "pid.json").read_text())["objective"]["closed_loop"]
     cl = closed["guard_scenarios"]
-    assert set(cl["square"]) == {"J_e"} and set(cl["disturbance"]) == {"J_e", "M_p", "M_pp", "M_a"}
+    assert set(cl["square"]) == set(cl["sine"]) == {"J_e"}
+    assert set(cl["disturbance"]) == {"J_e", "M_p", "M_pp", "M_a"}
     assert closed["guard_noise_seeds"] == 2
     # why each other set was refused, for the user who reads "kept the start"
     assert set(closed["refused"]) == set(closed["candidates"]) - {"start"} and closed["refused"]
     assert closed["kept"] == "start" or closed["refused"][closed["kept"]] is None
     for why in closed["refused"].values():
-        assert why is None or why.startswith(("validation J_e worse on joint", "square ", "disturbance ")), why
+        assert why is None or why.startswith(("validation J_e worse on joint", "square ", "sine ", "disturbance ")), why
     pick = next(iter(closed["refused"]))  # the search's own pick, written beside the result when refused
     refused_file = tmp_path / "pid_refused_pick.json"
     assert refused_file.is_file() == (closed["refused"][pick] is not None and not pick.endswith(tune.api.START_GENES)), pick
@@ -187,20 +189,22 @@ def test_named_guard_scenarios_score_the_start_as_simulate_runs_it(tmp_path, arm
         for v in rows.values():
             t, s0 = np.array(v["tuned_per_joint"]), np.array(v["start_per_joint"])
             assert np.all(t <= s0 * (1 + s.guard_rise_max)) and t.mean() <= s0.mean() * (1 + 1e-6)
-    # each row is the mean over noise seeds 0 and 1. The start's J_e on the square, from the
-    # in-scan reducer (the guard scores the stored trace)
+    # each row is the mean over noise seeds 0 and 1. The start's J_e on the square and the sine,
+    # from the in-scan reducer (the guard scores the stored trace)
     ctrl = controllers.make("pid", arm)
     H = cfglib.scenario_spec(cfg, "square").horizon(arm.dt)
     red = objectives.law_reducer(arm.dt, H, s.law_w, u_scale=np.asarray(arm.rated_torque))
     run = jax.jit(make_rollout(arm, ctrl, H, sensor=cfglib.sensor_from_config(cfg), reducer=red))
-    Js = []
-    for seed in (0, 1):
-        (J, _), div = run(cfglib.default_gains(cfg, ctrl, arm.nj, arm),
-                          cfglib.scenario_from_config(cfg, "square", arm, jax.random.PRNGKey(seed))[0])
-        assert not bool(div)
-        Js.append(np.asarray(J))
-    assert np.max(np.abs(Js[1] / Js[0] - 1)) > 1e-4  # the seeds differ, so the mean is tested
-    np.testing.assert_allclose(cl["square"]["J_e"]["start_per_joint"], np.mean(Js, 0), rtol=1e-5)
+    for name in ("square", "sine"):
+        Js = []
+        for seed in (0, 1):
+            (J, _), div = run(cfglib.default_gains(cfg, ctrl, arm.nj, arm),
+                              cfglib.scenario_from_config(cfg, name, arm, jax.random.PRNGKey(seed))[0])
+            assert not bool(div)
+            Js.append(np.asarray(J))
+        assert np.max(np.abs(Js[1] / Js[0] - 1)) > 1e-4  # the seeds differ, so the mean is tested
+        np.testing.assert_allclose(cl[name]["J_e"]["start_per_joint"], np.mean(Js, 0), rtol=1e-5)
+    assert not np.allclose(cl["sine"]["J_e"]["start_per_joint"], cl["square"]["J_e"]["start_per_joint"], rtol=1e-2)
     # Table 2's rows: the mean of what train.simulate reports on seeds 0 and 1 (paper errors, deg)
     sim = []
     for seed in (0, 1):

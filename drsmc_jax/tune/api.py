@@ -79,13 +79,16 @@ class NamedChecks:
         ctrl = controllers.make(controller, arm)
         self._arm, self._w, self._evaluate = arm, settings.law_w, evaluate
         self._cfg, self._names = cfg, settings.guard_scenarios
-        self._runs, rows = [], []
+        self._runs, rows, by_horizon = [], [], {}
         for name in settings.guard_scenarios:
             spec = scenario_spec(cfg, name)
-            run = make_rollout(arm, ctrl, spec.horizon(arm.dt), sensor=sensor_from_config(cfg), actuator=actuator,
-                               unroll=settings.unroll)
+            T = spec.horizon(arm.dt)
+            if T not in by_horizon:  # scenarios of one horizon share one compiled rollout
+                run = make_rollout(arm, ctrl, T, sensor=sensor_from_config(cfg), actuator=actuator,
+                                   unroll=settings.unroll)
+                by_horizon[T] = jax.jit(jax.vmap(run, in_axes=(0, None)))
             metrics = TABLE2 if spec.has_disturbance else ()
-            self._runs.append((jax.jit(jax.vmap(run, in_axes=(0, None))), spec, metrics))
+            self._runs.append((by_horizon[T], spec, metrics))
             rows += [(name, "J_e")] + [(name, m) for m in metrics]
         self.rows = tuple(rows)
         self._draws = [self._draw(k) for k in range(settings.guard_noise_seeds)]
