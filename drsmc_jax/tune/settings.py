@@ -25,7 +25,7 @@ class TrainDist(NamedTuple):
     dist_frac_max: float  # its level, up to this fraction of rated torque
     dist_freq: tuple  # (lo, hi) [Hz]
     dist_draw: str  # "random": each draw disturbed with probability dist_prob; "stratified": exactly
-    # round(dist_prob * S) of the S draws, so a small validation set cannot miss the disturbance
+    # dist_prob * S of the S draws, half rounded up, so a small validation set cannot miss the disturbance
 
 
 def sample_scenarios(key, S: int, arm, q0, td: TrainDist, horizon_s: float) -> Scenario:
@@ -38,7 +38,8 @@ def sample_scenarios(key, S: int, arm, q0, td: TrainDist, horizon_s: float) -> S
     ref = signals.random_references(kr, S, nj, td.amp_deg, td.freq, td.forms)
     ref = ref._replace(offset=ref.offset + jnp.asarray(q0, dtype))
     if td.dist_draw == "stratified":
-        on = (jax.random.permutation(kd1, S) < round(td.dist_prob * S))[:, None]
+        # half rounds up (not Python's round-half-even), so one draw at dist_prob 0.5 is disturbed
+        on = (jax.random.permutation(kd1, S) < int(td.dist_prob * S + 0.5))[:, None]
     else:
         on = jax.random.bernoulli(kd1, td.dist_prob, (S, 1))
     frac = jax.random.uniform(kd2, (S, nj), dtype, 0.0, td.dist_frac_max)
