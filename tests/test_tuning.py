@@ -281,11 +281,11 @@ def test_stratified_draws_carry_exactly_the_disturbed_share(arm):
             assert np.all(tq >= 0) and np.all(tq <= s.train.dist_frac_max * np.asarray(arm.rated_torque) + 1e-9)
             counts[m].append(int((tq.max(axis=1) > 0).sum()))
     assert counts["stratified"] == [2] * 12  # dist_prob 0.5 of 4 draws, every key
+    assert len(set(counts["random"])) > 1  # the paper's random subset varies from draw to draw
     s = st["stratified"]
     for S, n in ((1, 1), (3, 2)):  # half rounds up
         sc = tune.sample_scenarios(jax.random.PRNGKey(0), S, arm, q0, s.train, s.horizon_s)
         assert int((np.asarray(sc.dist.tq).max(axis=1) > 0).sum()) == n, S
-    assert len(set(counts["random"])) > 1  # the paper's random subset varies from draw to draw
     with pytest.raises(cfglib.ConfigError, match="tune\\.train\\.dist_draw"):
         tune.settings_from_config(cfglib.load_config(overrides=["tune.train.dist_draw=half"]))
 

@@ -89,16 +89,17 @@ def alternatives(pool, score, start_genes, pick, *, n: int, shrinks=()) -> dict:
     return out
 
 
-def worse(J, J0) -> np.ndarray:
-    """Where J is worse than J0 beyond round-off (elementwise; the validation draws' rule)."""
-    return ~(np.asarray(J) <= np.asarray(J0) * (1 + 1e-9))
+def worse(J, J0, rise: float = 1e-9) -> np.ndarray:
+    """Where J is above J0 by more than `rise` (relative, elementwise; the default is round-off,
+    the validation draws' rule). NaN counts as worse."""
+    return ~(np.asarray(J) <= np.asarray(J0) * (1 + rise))
 
 
 def _row_failures(C, C0, rise_max: float):
     """(..., rows, nj) against the start's: where each row's mean over joints is worse (..., rows),
     and where a joint rises by more than `rise_max` (relative; 0: none) (..., rows, nj)."""
     C, C0 = np.asarray(C), np.asarray(C0)
-    return worse(C.mean(-1), C0.mean(-1)), ~(C <= C0 * (1 + max(rise_max, 1e-9)))
+    return worse(C.mean(-1), C0.mean(-1)), worse(C, C0, max(rise_max, 1e-9))
 
 
 def rows_pass(C, C0, rise_max: float) -> np.ndarray:

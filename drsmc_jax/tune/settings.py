@@ -124,13 +124,13 @@ def settings_from_config(cfg: dict) -> TuneSettings:
         raise ConfigError(f"config [tune]: {exc}") from exc
     if s.n_scenarios < 1 or s.n_val_scenarios < 1 or s.horizon_s <= 0 or s.unroll < 1:
         raise ConfigError("config [tune]: n_scenarios, n_val_scenarios, unroll >= 1 and horizon_s > 0 required")
-    if s.optimizer not in optim.OPTIMIZERS:
-        raise ConfigError(f"config field 'tune.optimizer' must be one of {list(optim.OPTIMIZERS)}, "
-                          f"got {s.optimizer!r}")
+    for field, v, choices in (("tune.optimizer", s.optimizer, optim.OPTIMIZERS), ("tune.loop", s.loop, fused.LOOPS),
+                              ("tune.train.dist_draw", s.train.dist_draw, DIST_DRAWS),
+                              ("tune.law_train_score", s.law_train_score, LAW_TRAIN_SCORES)):
+        if v not in choices:
+            raise ConfigError(f"config field '{field}' must be one of {list(choices)}, got {v!r}")
     if not 0 < s.cma_std <= 1:
         raise ConfigError(f"config field 'tune.cma_std' must be in (0, 1] (gene units), got {s.cma_std}")
-    if s.loop not in fused.LOOPS:
-        raise ConfigError(f"config field 'tune.loop' must be one of {list(fused.LOOPS)}, got {s.loop!r}")
     if s.bl_gain_max < 0:
         raise ConfigError(f"config field 'tune.bl_gain_max' must be >= 0, got {s.bl_gain_max}")
     for k, v in s.eso_dist_bw_min:
@@ -141,12 +141,6 @@ def settings_from_config(cfg: dict) -> TuneSettings:
         raise ConfigError(f"config field 'tune.guard_pool' must be >= 0, got {s.guard_pool}")
     if not all(0 < a < 1 for a in s.guard_shrinks):
         raise ConfigError(f"config field 'tune.guard_shrinks' must hold factors in (0, 1), got {list(s.guard_shrinks)}")
-    if s.train.dist_draw not in DIST_DRAWS:
-        raise ConfigError(f"config field 'tune.train.dist_draw' must be one of {list(DIST_DRAWS)}, "
-                          f"got {s.train.dist_draw!r}")
-    if s.law_train_score not in LAW_TRAIN_SCORES:
-        raise ConfigError(f"config field 'tune.law_train_score' must be one of {list(LAW_TRAIN_SCORES)}, "
-                          f"got {s.law_train_score!r}")
     if s.guard_noise_seeds < 1:
         raise ConfigError(f"config field 'tune.guard_noise_seeds' must be >= 1, got {s.guard_noise_seeds}")
     if not 0 <= s.guard_rise_max < 1:
