@@ -18,7 +18,8 @@ from drsmc_jax.loop import make_rollout, stack_scenarios
 TINY = ["tune.population=8", "tune.islands=2", "tune.elite=1", "tune.generations=4", "tune.migration_interval=2",
         "tune.horizon_s=0.5", "tune.n_scenarios=2", "tune.n_val_scenarios=3", "tune.checkpoint_every=2",
         "tune.law_weights.T0=0.2", "tune.law_weights.dT=0.1",
-        "tune.guard_noise_seeds=1"]  # the named rows over seeds have their own test
+        "tune.guard_noise_seeds=1",  # the named rows over seeds have their own test
+        "tune.restarts=1"]  # and so do restarts (the ESO test)
 # the ESO stage replays recorded data (no plant per candidate): a larger budget is cheap
 ESO_BUDGET = TINY + ["tune.population=24", "tune.generations=6"]
 DT = 1e-3
@@ -146,6 +147,22 @@ def test_tune_eso_small_budget_beats_defaults_and_resumes(tmp_path, capsys):
     with pytest.raises(SystemExit):
         tune_eso.main(args + ["--resume", "--set", "tune.seed=9"])
     assert "different settings" in capsys.readouterr().err
+    # a second restart resumes the finished first (tune.restarts changes no search's result), runs
+    # its own search on its own seed, and both go to one guard: a superset of the first's sets
+    one = json.loads((tmp_path / "a" / "ladrc_eso.json").read_text())["objective"]["closed_loop"]
+    tune_eso.main(args[:3] + [str(tmp_path / "a")] + args[4:] + ["--resume", "--set", "tune.restarts=2"])
+    doc = json.loads((tmp_path / "a" / "ladrc_eso.json").read_text())
+    two = doc["objective"]["closed_loop"]
+    assert doc["meta"]["restarts"] == 2
+    z1, z2 = (np.load(tmp_path / "a" / f"ladrc_eso{t}.ckpt.npz") for t in ("", ".r2"))
+    assert not np.allclose(z1["genes"], z2["genes"])  # another seed, another search
+    assert set(one["candidates"]) < set(two["candidates"])
+    assert any("restart 2" in k for k in two["candidates"]), list(two["candidates"])
+    for k, v in one["candidates"].items():  # the first restart's sets score as they did alone
+        np.testing.assert_allclose(two["candidates"][k], v, rtol=1e-9, err_msg=k)
+    log_sum = [float(np.sum(np.log(c["tuned_per_joint"]))) for c in (one, two)]
+    assert log_sum[1] <= log_sum[0] + 1e-9  # the guard's choice among more sets is no worse
+    assert np.all(np.asarray(two["tuned_per_joint"]) <= np.asarray(two["start_per_joint"]) * (1 + 1e-9))
 
 
 def test_tune_controller_small_budget_beats_defaults(tmp_path):
@@ -455,7 +472,7 @@ def test_named_rows_bound_each_joint_and_each_rows_mean():
                    rise_max=0.05)
     assert g.label == "alt" and set(g.table) == {"start", "tuned", "alt", "tuned on joints [1, 3], start elsewhere"}
     for bad in ("tune.guard_rise_max=1.0", "tune.guard_shrinks=[0.5, 1.0]", "tune.guard_pool=-1",
-                "tune.guard_noise_seeds=0"):
+                "tune.guard_noise_seeds=0", "tune.restarts=0"):
         with pytest.raises(cfglib.ConfigError, match=bad.split("=")[0].replace(".", "\\.")):
             tune.settings_from_config(cfglib.load_config(overrides=[bad]))
 
@@ -471,6 +488,25 @@ def test_alternatives_are_distinct_qualified_sets_and_shrunk_picks():
     np.testing.assert_array_equal(alt["validation rank 2"], other)
     np.testing.assert_allclose(alt["pick shrunk to 0.1 of its step from the start"], 0.1)
     assert selection.alternatives(pool, score, start, start, n=0, shrinks=(0.5,)) == {}  # pick = start: none
+    # the start come back from the search through float32 (3e-7 gene units off) is the start: not
+    # shrunk, not listed beside it
+    near = start + 3e-7
+    assert selection.same_genes(near, start) and not selection.same_genes(start + 1e-4, start)
+    assert selection.alternatives(pool, score, start, near, n=0, shrinks=(0.5,)) == {}
+    alt = selection.alternatives(np.stack([pick, near, other]), np.array([-3.0, -2.0, -1.0]), start, pick, n=4)
+    assert list(alt) == ["validation rank 2"]
+    np.testing.assert_array_equal(alt["validation rank 2"], other)
+
+
+def test_restart_seeds_and_checkpoints_are_distinct_and_the_first_is_the_plain_runs(tmp_path):
+    from drsmc_jax.tune import api
+    assert api.restart_seed(7, 0) == 7
+    seeds = [api.restart_seed(s, r) for s in range(4) for r in range(1, 4)]
+    assert len(set(seeds)) == len(seeds) and all(0 <= x < 2 ** 63 for x in seeds)
+    assert api.restart_seed(3, 2) == api.restart_seed(3, 2)  # deterministic, so a restart resumes
+    ck = tmp_path / "drsmc_law.ckpt.npz"
+    assert api.restart_checkpoint(ck, 0) == ck and api.restart_checkpoint(None, 1) is None
+    assert api.restart_checkpoint(ck, 1) == tmp_path / "drsmc_law.r2.ckpt.npz"
 
 
 def test_boundary_layer_bound_makes_chattering_laws_infeasible(arm):

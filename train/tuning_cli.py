@@ -82,9 +82,12 @@ def write_result(out, tag: str, controller: str, label: str, arm, cfg, settings,
               f"{label} of {settings.n_val_scenarios} check scenarios fell): mean "
               f"{np.mean(r.refinement['check_before_per_joint']):.5g} -> "
               f"{np.mean(r.refinement['check_after_per_joint']):.5g}")
-    print(f"{tag}: {settings.ga.population} x {settings.ga.generations} generations, "
-          f"{settings.n_scenarios} scenarios/candidate, {res.seconds:.1f}s, "
-          f"{res.evals_per_s:,.0f} candidate-evaluations/s")
+    searches = r.searches or (res,)
+    for i, sr in enumerate(searches):
+        print(f"{tag}{'' if len(searches) == 1 else f' restart {i + 1} of {len(searches)}'}: "
+              f"{settings.ga.population} x {settings.ga.generations} generations, "
+              f"{settings.n_scenarios} scenarios/candidate, {sr.seconds:.1f}s, "
+              f"{sr.evals_per_s:,.0f} candidate-evaluations/s")
     if label != "J_e":
         print(f"stage objective {label} on the validation scenarios (lower is better):")
         print(summary_table(arm.joint_names, r.J_stage_start, r.J_stage_kept, label))
@@ -110,7 +113,8 @@ def write_result(out, tag: str, controller: str, label: str, arm, cfg, settings,
             print(f"  {k}: " + ("qualified; the kept set scores better on the validation scenarios (sum of log J_e)"
                                 if v is None else f"refused: {v}"))
     meta = {"config": cfg, "seed": settings.seed, "stage": tag, "generations": settings.ga.generations,
-            "population": settings.ga.population, "seconds": res.seconds, "evals_per_s": res.evals_per_s,
+            "population": settings.ga.population, "restarts": len(searches),
+            "seconds": float(sum(sr.seconds for sr in searches)), "evals_per_s": res.evals_per_s,
             "tuned_fields": list(stage.space.names), **(extra_meta or {})}
     objective = {"name": label, "per_joint": r.J_stage_kept.tolist(), "default_per_joint": r.J_stage_start.tolist(),
                  "history_best": res.history.tolist(), "refinement": r.refinement,

@@ -17,7 +17,7 @@ from drsmc_jax import controllers, objectives
 from drsmc_jax.controllers import base as cbase
 from drsmc_jax.tune.gradient import refine
 from drsmc_jax.tune.search import GAResult, flatten, run_search
-from drsmc_jax.tune.selection import GuardResult, alternatives, guard, ranked
+from drsmc_jax.tune.selection import GuardResult, alternatives, guard, ranked, same_genes
 from drsmc_jax.tune.settings import TuneSettings
 from drsmc_jax.tune.space import encode, stage_params
 from drsmc_jax.tune.stages import Stage, eso_stage, fixed_batches, law_stage
@@ -26,7 +26,8 @@ HAS_ESO = ("ladrc", "drsmc")
 START_GENES = " (the start's own genes)"  # suffix of a pick label where the search found nothing better
 
 # settings that change how a run is computed or reported, not what the search finds
-NOT_RESULT = ("tune.checkpoint_every", "tune.eval_chunk", "tune.unroll", "tune.loop", "tune.refine_steps", "tune.refine_lr",
+# (tune.restarts: each restart's search depends on its own seed alone, so more restarts resume the first)
+NOT_RESULT = ("tune.restarts", "tune.checkpoint_every", "tune.eval_chunk", "tune.unroll", "tune.loop", "tune.refine_steps", "tune.refine_lr",
               "tune.refine_scenarios", "tune.refine_td_eps", "tune.refine_phi_min")
 
 
@@ -38,6 +39,7 @@ class TuneResult(NamedTuple):
     search: GAResult
     refinement: dict | None  # exact check-draw J before / after, steps
     stopped: bool  # stop_after ended the search early (resume from the checkpoint)
+    searches: tuple = ()  # every restart's GAResult (search is the first's)
 
 
 def run_provenance(cfg: dict, arm, start, actuator=None, actuator_id: str = "") -> dict:
@@ -139,6 +141,20 @@ def _one(params):
     return jax.tree_util.tree_map(lambda v: np.asarray(v)[None], params)
 
 
+def restart_seed(seed: int, r: int) -> int:
+    """The search seed of restart r (0: `seed` itself, so one restart is the plain run)."""
+    if r == 0:
+        return seed
+    return int(np.random.SeedSequence([seed, r]).generate_state(1)[0] >> 1)
+
+
+def restart_checkpoint(checkpoint: pathlib.Path | None, r: int) -> pathlib.Path | None:
+    """Restart r's checkpoint: `checkpoint` itself for r = 0, else <name>.r<r + 1> beside it."""
+    if checkpoint is None or r == 0:
+        return checkpoint
+    return checkpoint.with_name(checkpoint.name.replace(".ckpt.npz", "") + f".r{r + 1}.ckpt.npz")
+
+
 def tune(stage: Stage, settings: TuneSettings, *, start, nj: int, closed_loop: Callable | None = None,
          checkpoint: pathlib.Path | None = None, resume: bool = False, sharding=None, progress: bool = True,
          fingerprint_extra: str = "", provenance: dict | None = None, stop_after: int | None = None,
@@ -148,37 +164,49 @@ def tune(stage: Stage, settings: TuneSettings, *, start, nj: int, closed_loop: C
     (`closed_loop`, default stage.evaluate) and keep the best that is no worse on any joint
     (and, with `checks`, no worse on any named row's mean over joints nor on any of its joints
     by more than settings.guard_rise_max: named_checks; then the next sets of the validation
-    ranking and the shrunk pick are scored as well)."""
+    ranking and the shrunk pick are scored as well).
+    With settings.restarts > 1 the search runs that many times from the start on its own seeds
+    (restart_seed; each with its own checkpoint), and every restart's pick and alternatives go to
+    the one guard, on the same validation draws."""
     seed = encode(stage.space, start)
-    res = run_search(stage, settings, nj=nj, seeds=[seed], ckpt=checkpoint, resume=resume, progress=progress,
-                     fingerprint_extra=fingerprint_extra, stop_after=stop_after, sharding=sharding,
-                     provenance=provenance)
-    if res.generations_run < settings.ga.generations:
-        return TuneResult(start, None, None, None, res, None, True)
-    pool, score = ranked(stage, res, start_genes=seed)
-    genes = pool[0]
-    pick = "GA pick" if settings.optimizer == "ga" else f"{settings.optimizer.upper()} pick"
-    if np.array_equal(genes, seed):  # no set of the search beat the start on every validation joint
-        pick += START_GENES
-    candidates = {pick: stage_params(stage, genes)}
-    refined = None
-    if settings.refine_steps > 0:
-        g2, l0, l1 = refine(stage, genes, settings, progress=progress)
-        refined = {"check_before_per_joint": l0.tolist(), "check_after_per_joint": l1.tolist(),
-                   "steps": settings.refine_steps}
-        candidates[f"{next(iter(candidates))} + gradient refinement"] = stage_params(stage, g2)
+    name = "GA" if settings.optimizer == "ga" else settings.optimizer.upper()
+    candidates, extra, searches, picked, refined = {}, {}, [], [], None
+    for r in range(settings.restarts):
+        ckpt = restart_checkpoint(checkpoint, r)
+        res = run_search(stage, dataclasses.replace(settings, seed=restart_seed(settings.seed, r)), nj=nj,
+                         seeds=[seed], ckpt=ckpt, resume=resume and (r == 0 or (ckpt is not None and ckpt.is_file())),
+                         progress=progress, fingerprint_extra=fingerprint_extra, stop_after=stop_after,
+                         sharding=sharding, provenance=provenance)
+        searches.append(res)
+        if res.generations_run < settings.ga.generations:
+            return TuneResult(start, None, None, None, searches[0], None, True, tuple(searches))
+        pool, score = ranked(stage, res, start_genes=seed)
+        genes = pool[0]
+        tag = "" if r == 0 else f"restart {r + 1} "  # restart 1's labels are the plain run's
+        pick = f"{name} pick" + ("" if r == 0 else f", restart {r + 1}")
+        at_start = same_genes(genes, seed)  # no set of the search beat the start on every validation joint
+        if at_start:  # (up to the round-off of its genes: the start itself, not a set to shrink or report)
+            pick, genes = pick + START_GENES, seed
+        if not any(same_genes(genes, h) for h in picked):  # not an earlier restart's pick (e.g. the start)
+            picked.append(genes)
+            candidates[pick] = start if at_start else stage_params(stage, genes)
+            if settings.refine_steps > 0:
+                g2, l0, l1 = refine(stage, genes, settings, progress=progress)
+                if refined is None:  # the first restart's, as reported
+                    refined = {"check_before_per_joint": l0.tolist(), "check_after_per_joint": l1.tolist(),
+                               "steps": settings.refine_steps}
+                candidates[f"{pick} + gradient refinement"] = stage_params(stage, g2)
+        if checks is not None:  # the named rows rank sets differently from the draws: score more of them
+            extra.update({tag + k: stage_params(stage, v) for k, v in alternatives(
+                pool, score, seed, genes, n=settings.guard_pool, shrinks=settings.guard_shrinks).items()})
     evaluate = closed_loop or stage.evaluate
-    extra = None
-    if checks is not None:  # the named rows rank sets differently from the draws: score more of them
-        extra = {k: stage_params(stage, v) for k, v in alternatives(
-            pool, score, seed, genes, n=settings.guard_pool, shrinks=settings.guard_shrinks).items()}
-    g = guard(evaluate, start, candidates, mix_fields=stage.space.names, checks=checks, extra=extra,
+    g = guard(evaluate, start, candidates, mix_fields=stage.space.names, checks=checks, extra=extra or None,
               rise_max=settings.guard_rise_max)
     if evaluate is stage.evaluate:
         J0, J1 = g.J_start, g.J_kept
     else:
         J0, J1 = (np.asarray(stage.evaluate(_one(p)))[0] for p in (start, g.params))
-    return TuneResult(g.params, g, J0, J1, res, refined, False)
+    return TuneResult(g.params, g, J0, J1, searches[0], refined, False, tuple(searches))
 
 
 def checkpoint_path(checkpoint_dir, tag: str) -> pathlib.Path | None:

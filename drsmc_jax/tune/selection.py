@@ -67,6 +67,15 @@ def select(stage: Stage, result: GAResult, *, top: int = 8, hall: int = 16, star
     return ranked(stage, result, top=top, hall=hall, start_genes=start_genes)[0][0]
 
 
+GENE_ROUNDOFF = 1e-6  # gene units: a float32 decode-encode round trip of the start moves ~3e-7
+
+
+def same_genes(a, b) -> bool:
+    """Whether two gene arrays are one set up to round-off (the start's genes come back from the
+    search as a float32 round trip: beta3 27000046 for 27000000)."""
+    return bool(np.allclose(np.asarray(a, float), np.asarray(b, float), rtol=0.0, atol=GENE_ROUNDOFF))
+
+
 def alternatives(pool, score, start_genes, pick, *, n: int, shrinks=()) -> dict:
     """Further sets for the named guard, label -> genes: the next `n` distinct sets of
     `ranked`'s pool that qualified there (not the pick, not the start), and the pick moved
@@ -79,11 +88,11 @@ def alternatives(pool, score, start_genes, pick, *, n: int, shrinks=()) -> dict:
     for g, s in zip(pool, score):
         if len(out) >= n or not np.isfinite(s):
             break
-        if any(np.array_equal(g, h) for h in seen):
+        if any(same_genes(g, h) for h in seen):
             continue
         seen.append(g)
         out[f"validation rank {len(out) + 2}"] = g
-    if not np.array_equal(pick, start_genes):
+    if not same_genes(pick, start_genes):
         for a in shrinks:
             out[f"pick shrunk to {a:g} of its step from the start"] = start_genes + a * (pick - start_genes)
     return out

@@ -82,6 +82,7 @@ class TuneSettings:
     guard_rise_max: float  # the most one joint of a named row may rise (relative), each row's mean no worse
     guard_noise_seeds: int  # the named rows are means over sensor-noise seeds 0 .. this - 1
     law_train_score: str  # the law stage's fitness over draws: "mean" (J_e) or "relative" (J_e / start's)
+    restarts: int  # searches per stage, each on its own seed, all guarded together (1: the paper's one run)
 
     def eso_floor(self, controller: str) -> float:
         """The observer floor of `controller` (beta3 / beta2, rad/s; 0: none)."""
@@ -118,7 +119,8 @@ def settings_from_config(cfg: dict) -> TuneSettings:
             optimizer=str(t["optimizer"]), cma_std=float(t["cma_std"]),
             guard_scenarios=tuple(str(n) for n in t["guard_scenarios"]), guard_pool=int(t["guard_pool"]),
             guard_shrinks=tuple(float(a) for a in t["guard_shrinks"]), guard_rise_max=float(t["guard_rise_max"]),
-            guard_noise_seeds=int(t["guard_noise_seeds"]), law_train_score=str(t["law_train_score"]))
+            guard_noise_seeds=int(t["guard_noise_seeds"]), law_train_score=str(t["law_train_score"]),
+            restarts=int(t["restarts"]))
         objectives.check_errors(s.law_w)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"config [tune]: {exc}") from exc
@@ -137,6 +139,8 @@ def settings_from_config(cfg: dict) -> TuneSettings:
         if k not in ("ladrc", "drsmc") or v < 0:
             raise ConfigError(f"config field 'tune.eso_dist_bw_min.{k}' must name a law with an ESO "
                               f"(ladrc, drsmc) and be >= 0, got {v}")
+    if s.restarts < 1:
+        raise ConfigError(f"config field 'tune.restarts' must be >= 1, got {s.restarts}")
     if s.guard_pool < 0:
         raise ConfigError(f"config field 'tune.guard_pool' must be >= 0, got {s.guard_pool}")
     if not all(0 < a < 1 for a in s.guard_shrinks):
