@@ -118,14 +118,16 @@ def test_tune_eso_small_budget_beats_defaults_and_resumes(tmp_path, capsys):
     from train import tune_eso
     full = tune_eso.main(["--controller", "ladrc", "--out", str(tmp_path / "a"), "--no-progress"]
                          + sum([["--set", s] for s in ESO_BUDGET], []))
-    # the guard: J never worse than the start on a joint, and in closed loop J_e never worse either
-    assert np.all(full["J_tuned"] <= full["J_default"] * (1 + 1e-9))
+    # the guard's rule on the validation draws (each joint within tune.val_rise_max, the mean no
+    # worse), on the stage's J and in closed loop on J_e
+    rise = tune.settings_from_config(cfglib.load_config(overrides=ESO_BUDGET)).val_rise_max
+    assert selection.draws_pass(full["J_tuned"], full["J_default"], rise)
     g = full["guard"]
-    assert np.all(g.J_kept <= g.J_start * (1 + 1e-9))
+    assert selection.draws_pass(g.J_kept, g.J_start, rise)
     doc = json.loads((tmp_path / "a" / "ladrc_eso.json").read_text())
     cl = doc["objective"]["closed_loop"]
     assert cl["name"] == "J_e" and cl["errors"] == "paper" and len(cl["tuned_per_joint"]) == 6
-    assert np.all(np.asarray(cl["tuned_per_joint"]) <= np.asarray(cl["start_per_joint"]) * (1 + 1e-9))
+    assert selection.draws_pass(cl["tuned_per_joint"], cl["start_per_joint"], rise)
     assert doc["schema"] == "drsmc-gains/1" and doc["meta"]["stage"] == "ladrc_eso"
     assert len(doc["objective"]["per_joint"]) == 6 and doc["meta"]["package_version"]
     arm = cfglib.arm_from_config(cfglib.load_config())
@@ -162,7 +164,7 @@ def test_tune_eso_small_budget_beats_defaults_and_resumes(tmp_path, capsys):
         np.testing.assert_allclose(two["candidates"][k], v, rtol=1e-9, err_msg=k)
     log_sum = [float(np.sum(np.log(c["tuned_per_joint"]))) for c in (one, two)]
     assert log_sum[1] <= log_sum[0] + 1e-9  # the guard's choice among more sets is no worse
-    assert np.all(np.asarray(two["tuned_per_joint"]) <= np.asarray(two["start_per_joint"]) * (1 + 1e-9))
+    assert selection.draws_pass(two["tuned_per_joint"], two["start_per_joint"], rise)
 
 
 def test_tune_controller_small_budget_beats_defaults(tmp_path):
@@ -171,7 +173,8 @@ def test_tune_controller_small_budget_beats_defaults(tmp_path):
     # refused on the full-horizon named scenarios, whose guard has its own tests below
     r = tune_controller.main(["--controller", "pid", "--out", str(tmp_path), "--no-progress"]
                              + sum([["--set", s] for s in TINY + ["tune.guard_scenarios=[]"]], []))
-    assert np.all(r["J_tuned"] <= r["J_default"] * (1 + 1e-9))  # the guard
+    rise = tune.settings_from_config(cfglib.load_config(overrides=TINY)).val_rise_max
+    assert selection.draws_pass(r["J_tuned"], r["J_default"], rise)  # the guard
     assert np.mean(r["J_tuned"]) < np.mean(r["J_default"])  # and the GA found something
     assert (tmp_path / "pid.json").is_file()
 
@@ -444,6 +447,10 @@ def test_guard_scenarios_refuse_a_set_better_on_the_draws_but_worse_on_a_named_s
         tune.settings_from_config(cfglib.load_config(overrides=['tune.guard_scenarios=["square", "nope"]']))
 
 
+def _stack_one(p):
+    return jax.tree_util.tree_map(lambda v: jnp.asarray(v)[None], p)
+
+
 def test_named_rows_bound_each_joint_and_each_rows_mean():
     start = _GuardP(_GuardLaw(jnp.array([1.0, 1.0, 1.0]), jnp.array([5.0, 5.0, 5.0])))
 
@@ -467,12 +474,22 @@ def test_named_rows_bound_each_joint_and_each_rows_mean():
         g = tune.guard(evaluate, start, {"tuned": one(v)}, checks=checks, rise_max=rise)
         assert (g.label == "tuned") == kept, (v, rise)
         assert g.refused["start"] is None and g.refused["tuned"] == why.get((v, rise)), (v, rise)
+    # the validation draws under tune.val_rise_max: the same rule on their J_e (strict at 0)
+    vwhy = {(2.0, 0.0): "validation J_e worse on joint 2 +3.0 %",
+            (3.0, 0.05): "validation J_e: joint 2 +8.0 % (more than 5%)",
+            (4.0, 0.05): "validation J_e: mean over joints +4.0 %"}
+    for v, rise, kept in [(2.0, 0.05, True), (2.0, 0.0, False), (3.0, 0.05, False), (4.0, 0.05, False)]:
+        g = tune.guard(lambda p: checks(p)[:, 0], start, {"tuned": one(v)}, val_rise=rise)
+        assert (g.label == "tuned") == kept, (v, rise)
+        assert g.refused["tuned"] == vwhy.get((v, rise)), (v, rise)
+        J = checks(_stack_one(one(v)))[:, 0]
+        assert bool(selection.draws_pass(J, np.ones(3), rise)[0]) == kept, (v, rise)
     # an extra set is scored beside the candidates (not mixed) and kept when it alone qualifies
     g = tune.guard(evaluate, start, {"tuned": one(3.0)}, ("beta1",), checks=checks, extra={"alt": one(2.0)},
                    rise_max=0.05)
     assert g.label == "alt" and set(g.table) == {"start", "tuned", "alt", "tuned on joints [1, 3], start elsewhere"}
     for bad in ("tune.guard_rise_max=1.0", "tune.guard_shrinks=[0.5, 1.0]", "tune.guard_pool=-1",
-                "tune.guard_noise_seeds=0", "tune.restarts=0"):
+                "tune.guard_noise_seeds=0", "tune.restarts=0", "tune.val_rise_max=-0.1"):
         with pytest.raises(cfglib.ConfigError, match=bad.split("=")[0].replace(".", "\\.")):
             tune.settings_from_config(cfglib.load_config(overrides=[bad]))
 

@@ -6,7 +6,7 @@ checkpoint and resume, gradient refinement, and the closed-loop guard.
     settings = tune.settings_from_config(cfg)
     stage = tune.law_stage(arm, cfg, "drsmc", settings, start)
     result = tune.tune(stage, settings, start=start, nj=arm.nj)
-    result.params                      # never worse than `start` on any joint
+    result.params                      # no worse than `start` under the guard's rule
     tune.pipeline(arm, cfg, "drsmc", settings)   # ESO, law, joint fine-tune
 """
 from drsmc_jax.tune.api import (HAS_ESO, NOT_RESULT, TuneResult, checkpoint_path, closed_loop_evaluate,  # noqa: F401

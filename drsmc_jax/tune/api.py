@@ -32,7 +32,7 @@ NOT_RESULT = ("tune.restarts", "tune.checkpoint_every", "tune.eval_chunk", "tune
 
 
 class TuneResult(NamedTuple):
-    params: object  # the kept gains ((nj,) leaves): never worse than the start on any joint
+    params: object  # the kept gains ((nj,) leaves): no worse than the start under the guard's rule
     guard: GuardResult | None  # closed-loop J_e of the start, the kept gains and every candidate
     J_stage_start: np.ndarray | None  # (nj,) the stage's own objective (J or J_e), validation draw
     J_stage_kept: np.ndarray | None
@@ -161,8 +161,8 @@ def tune(stage: Stage, settings: TuneSettings, *, start, nj: int, closed_loop: C
          checks: Callable | None = None) -> TuneResult:
     """Search `stage` from `start` (settings.optimizer), pick on the validation draw, refine
     (settings.refine_steps), then guard: score the start and every candidate in closed loop
-    (`closed_loop`, default stage.evaluate) and keep the best that is no worse on any joint
-    (and, with `checks`, no worse on any named row's mean over joints nor on any of its joints
+    (`closed_loop`, default stage.evaluate) and keep the best that is no worse on the validation
+    draws (each joint within settings.val_rise_max, the mean no worse; 0: every joint) (and, with `checks`, no worse on any named row's mean over joints nor on any of its joints
     by more than settings.guard_rise_max: named_checks; then the next sets of the validation
     ranking and the shrunk pick are scored as well).
     With settings.restarts > 1 the search runs that many times from the start on its own seeds
@@ -180,7 +180,7 @@ def tune(stage: Stage, settings: TuneSettings, *, start, nj: int, closed_loop: C
         searches.append(res)
         if res.generations_run < settings.ga.generations:
             return TuneResult(start, None, None, None, searches[0], None, True, tuple(searches))
-        pool, score = ranked(stage, res, start_genes=seed)
+        pool, score = ranked(stage, res, start_genes=seed, rise=settings.val_rise_max)
         genes = pool[0]
         tag = "" if r == 0 else f"restart {r + 1} "  # restart 1's labels are the plain run's
         pick = f"{name} pick" + ("" if r == 0 else f", restart {r + 1}")
@@ -201,7 +201,7 @@ def tune(stage: Stage, settings: TuneSettings, *, start, nj: int, closed_loop: C
                 pool, score, seed, genes, n=settings.guard_pool, shrinks=settings.guard_shrinks).items()})
     evaluate = closed_loop or stage.evaluate
     g = guard(evaluate, start, candidates, mix_fields=stage.space.names, checks=checks, extra=extra or None,
-              rise_max=settings.guard_rise_max)
+              rise_max=settings.guard_rise_max, val_rise=settings.val_rise_max)
     if evaluate is stage.evaluate:
         J0, J1 = g.J_start, g.J_kept
     else:

@@ -21,7 +21,7 @@ def log_score(J) -> np.ndarray:
                     np.inf)
 
 
-def ranked(stage: Stage, result: GAResult, *, top: int = 8, hall: int = 16, start_genes=None):
+def ranked(stage: Stage, result: GAResult, *, top: int = 8, hall: int = 16, start_genes=None, rise: float = 0.0):
     """Every candidate set (m, nj, d), best first on the fixed validation scenarios, and its score.
 
     Candidates: the final population's `top` members per joint, the last `hall`
@@ -30,7 +30,8 @@ def ranked(stage: Stage, result: GAResult, *, top: int = 8, hall: int = 16, star
     that set is scored again as a whole, beside every candidate as it stands.
     The score is the sum over joints of log J; a set worse than the start on any
     joint scores inf (the start itself qualifies), so a noisy training draw or an
-    unlucky assembly never ranks above the start.
+    unlucky assembly never ranks above the start. With `rise` > 0 (tune.val_rise_max)
+    a set qualifies when its mean over joints is no worse and no joint rises by more.
     """
     f = np.where(np.isfinite(result.fitness), result.fitness, np.inf)
     order = np.argsort(f, axis=0)[:top]  # (top, nj) member indices per joint
@@ -56,7 +57,7 @@ def ranked(stage: Stage, result: GAResult, *, top: int = 8, hall: int = 16, star
     Jp = np.concatenate([score(assembled[None]), J], axis=0)  # (m + 1, nj)
     logsum = log_score(Jp)
     if start_genes is not None:
-        no_worse = ~np.any(worse(Jp, Jp[-1]), axis=1)  # pool[-1] is the start
+        no_worse = draws_pass(Jp, Jp[-1], rise)  # pool[-1] is the start
         logsum = np.where(no_worse, logsum, np.inf)
     order = np.argsort(logsum, kind="stable")  # ties: the first, as argmin
     return pool[order], logsum[order]
@@ -118,6 +119,13 @@ def rows_pass(C, C0, rise_max: float) -> np.ndarray:
     return ~(np.any(mean_worse, axis=-1) | np.any(joint_over, axis=(-2, -1)))
 
 
+def draws_pass(J, J0, rise: float) -> np.ndarray:
+    """The validation draws' rule: J (..., nj) against the start's J0 (nj,): every joint no worse
+    (rise = 0, the default), or the mean over joints no worse and no joint up by more than `rise`."""
+    J = np.asarray(J)
+    return rows_pass(J[..., None, :], np.asarray(J0)[None, :], rise)
+
+
 def _pct(a: float, b: float, bound: float | None = None) -> str:
     if not np.isfinite(a):
         return "non-finite"
@@ -130,16 +138,25 @@ def _pct(a: float, b: float, bound: float | None = None) -> str:
     return f"{p:+.2f} %" if bound is not None and round(p, 1) == round(bound * 100, 1) else f"{p:+.1f} %"
 
 
-def refusal(J, J0, C=None, C0=None, rows=None, rise_max: float = 0.0) -> str | None:
+def refusal(J, J0, C=None, C0=None, rows=None, rise_max: float = 0.0, val_rise: float = 0.0) -> str | None:
     """Why the guard refuses a set, in the user's words; None where it qualifies. J, J0: (nj,)
     validation J_e of the set and of the start; C, C0: (rows, nj) on the named rows, `rows` their
     names ((scenario, metric) pairs). The decision is the guard's: every validation joint no
-    worse, and `rows_pass`."""
+    worse (or with `val_rise` > 0, `draws_pass`), and `rows_pass`."""
     J, J0 = np.asarray(J, float), np.asarray(J0, float)
     parts = []
-    bad = np.flatnonzero(worse(J, J0))
-    if bad.size:
-        parts.append("validation J_e worse on " + ", ".join(f"joint {j + 1} {_pct(J[j], J0[j])}" for j in bad))
+    if val_rise > 0:
+        mean_worse, over = _row_failures(J[None], J0[None], val_rise)
+        bits = [f"mean over joints {_pct(J.mean(), J0.mean())}"] if mean_worse[0] else []
+        if over[0].any():
+            bits.append(", ".join(f"joint {j + 1} {_pct(J[j], J0[j], val_rise)}" for j in np.flatnonzero(over[0]))
+                        + f" (more than {val_rise:.0%})")
+        if bits:
+            parts.append("validation J_e: " + ", ".join(bits))
+    else:
+        bad = np.flatnonzero(worse(J, J0))
+        if bad.size:
+            parts.append("validation J_e worse on " + ", ".join(f"joint {j + 1} {_pct(J[j], J0[j])}" for j in bad))
     if C is not None:
         C, C0 = np.asarray(C, float), np.asarray(C0, float)
         mean_worse, joint_over = _row_failures(C, C0, rise_max)
@@ -173,12 +190,12 @@ class GuardResult(NamedTuple):
 
 
 def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None, extra: dict | None = None,
-          rise_max: float = 0.0) -> GuardResult:
+          rise_max: float = 0.0, val_rise: float = 0.0) -> GuardResult:
     """Never return worse gains than the start: score the start, every candidate
     and (with `mix_fields`) each candidate's per-joint mix with the start (its
     `mix_fields` taken only on the joints where it helps) in closed loop under
     J_e (`evaluate`: params with (P, nj) leaves -> (P, nj), on the fixed
-    validation scenarios). Among those no worse than the start on any joint,
+    validation scenarios). Among those no worse than the start on any joint (with `val_rise`, see below),
     the one with the least sum of log J_e; the start itself qualifies. With `checks`
     (params -> (P, C, nj), J_e on named scenarios, each on its own), a set must also be no
     worse than the start on every joint of each of them (and, with NamedChecks, on the Table 2
@@ -186,7 +203,8 @@ def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None, extra
     hardest draw (results/tuning_seeds/notes.md). On those rows the bound is looser than on the
     draws: each row's mean over joints must be no worse, and each joint may rise by at most
     `rise_max` (relative; 0: none). `extra` (label -> params) are scored beside the candidates
-    but not mixed (the named guard's alternatives)."""
+    but not mixed (the named guard's alternatives). `val_rise` > 0 loosens the validation draws'
+    rule the same way (draws_pass; tune.val_rise_max)."""
     labels = ["start"] + list(candidates) + list(extra or {})
     plist = [start] + list(candidates.values()) + list((extra or {}).values())
     J = np.asarray(evaluate(_stack(plist)))
@@ -212,7 +230,7 @@ def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None, extra
                 C = np.concatenate([C, np.where(np.isfinite(Cm), Cm, np.inf)], 0)
             labels += list(mixes)
             plist += list(mixes.values())
-    ok = ~np.any(worse(J, J[0]), axis=1)  # the joints are coupled: every joint must hold
+    ok = draws_pass(J, J[0], val_rise)  # the joints are coupled: every joint must hold (or the bound)
     if C is not None:
         # departure from a strict per-joint rule (measured, results/tuning_seeds/notes.md): on the
         # coupled arm no DRSMC set of three GA seeds held all 30 rows x joints, while sets that
@@ -221,7 +239,8 @@ def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None, extra
     score = np.where(ok, log_score(J), np.inf)
     i = int(np.argmin(score)) if np.any(np.isfinite(score)) else 0
     rows = None if C is None else getattr(checks, "rows", tuple(("check", str(r)) for r in range(C.shape[1])))
-    refused = {lab: refusal(J[k], J[0], None if C is None else C[k], None if C is None else C[0], rows, rise_max)
+    refused = {lab: refusal(J[k], J[0], None if C is None else C[k], None if C is None else C[0], rows, rise_max,
+                            val_rise)
                for k, lab in enumerate(labels)}
     return GuardResult(plist[i], labels[i], J[0], J[i], dict(zip(labels, J)),
                        None if C is None else dict(zip(labels, C)), rows, refused, dict(zip(labels, plist)))

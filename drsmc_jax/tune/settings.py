@@ -83,6 +83,7 @@ class TuneSettings:
     guard_noise_seeds: int  # the named rows are means over sensor-noise seeds 0 .. this - 1
     law_train_score: str  # the law stage's fitness over draws: "mean" (J_e) or "relative" (J_e / start's)
     restarts: int  # searches per stage, each on its own seed, all guarded together (1: the paper's one run)
+    val_rise_max: float  # the validation draws' rule: 0 every joint no worse; else mean no worse, joints within
 
     def eso_floor(self, controller: str) -> float:
         """The observer floor of `controller` (beta3 / beta2, rad/s; 0: none)."""
@@ -120,7 +121,7 @@ def settings_from_config(cfg: dict) -> TuneSettings:
             guard_scenarios=tuple(str(n) for n in t["guard_scenarios"]), guard_pool=int(t["guard_pool"]),
             guard_shrinks=tuple(float(a) for a in t["guard_shrinks"]), guard_rise_max=float(t["guard_rise_max"]),
             guard_noise_seeds=int(t["guard_noise_seeds"]), law_train_score=str(t["law_train_score"]),
-            restarts=int(t["restarts"]))
+            restarts=int(t["restarts"]), val_rise_max=float(t["val_rise_max"]))
         objectives.check_errors(s.law_w)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"config [tune]: {exc}") from exc
@@ -147,6 +148,8 @@ def settings_from_config(cfg: dict) -> TuneSettings:
         raise ConfigError(f"config field 'tune.guard_shrinks' must hold factors in (0, 1), got {list(s.guard_shrinks)}")
     if s.guard_noise_seeds < 1:
         raise ConfigError(f"config field 'tune.guard_noise_seeds' must be >= 1, got {s.guard_noise_seeds}")
+    if not 0 <= s.val_rise_max < 1:
+        raise ConfigError(f"config field 'tune.val_rise_max' must be in [0, 1), got {s.val_rise_max}")
     if not 0 <= s.guard_rise_max < 1:
         raise ConfigError(f"config field 'tune.guard_rise_max' must be in [0, 1), got {s.guard_rise_max}")
     for n in s.guard_scenarios:
