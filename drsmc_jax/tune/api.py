@@ -162,9 +162,10 @@ def tune(stage: Stage, settings: TuneSettings, *, start, nj: int, closed_loop: C
     """Search `stage` from `start` (settings.optimizer), pick on the validation draw, refine
     (settings.refine_steps), then guard: score the start and every candidate in closed loop
     (`closed_loop`, default stage.evaluate) and keep the best that is no worse on the validation
-    draws (each joint within settings.val_rise_max, the mean no worse; 0: every joint) (and, with `checks`, no worse on any named row's mean over joints nor on any of its joints
-    by more than settings.guard_rise_max: named_checks; then the next sets of the validation
-    ranking and the shrunk pick are scored as well).
+    draws (their mean no worse, each joint within settings.val_rise_max; 0: every joint no worse)
+    and, with `checks`, on the named rows (each row's mean no worse, each joint within
+    settings.guard_rise_max: named_checks; then the next sets of the validation ranking and the
+    shrunk pick are scored as well).
     With settings.restarts > 1 the search runs that many times from the start on its own seeds
     (restart_seed; each with its own checkpoint), and every restart's pick and alternatives go to
     the one guard, on the same validation draws."""
@@ -184,7 +185,7 @@ def tune(stage: Stage, settings: TuneSettings, *, start, nj: int, closed_loop: C
         genes = pool[0]
         tag = "" if r == 0 else f"restart {r + 1} "  # restart 1's labels are the plain run's
         pick = f"{name} pick" + ("" if r == 0 else f", restart {r + 1}")
-        at_start = same_genes(genes, seed)  # no set of the search beat the start on every validation joint
+        at_start = same_genes(genes, seed)  # no set of the search qualified above the start on the draws
         if at_start:  # (up to the round-off of its genes: the start itself, not a set to shrink or report)
             pick, genes = pick + START_GENES, seed
         if not any(same_genes(genes, h) for h in picked):  # not an earlier restart's pick (e.g. the start)

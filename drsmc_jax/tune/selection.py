@@ -138,19 +138,25 @@ def _pct(a: float, b: float, bound: float | None = None) -> str:
     return f"{p:+.2f} %" if bound is not None and round(p, 1) == round(bound * 100, 1) else f"{p:+.1f} %"
 
 
+def _row_refusal(c, c0, rise: float) -> list:
+    """What fails on one row (nj,) against the start's under the rows' rule, in the user's words."""
+    mean_worse, joint_over = _row_failures(c[None], c0[None], rise)
+    bits = [f"mean over joints {_pct(c.mean(), c0.mean())}"] if mean_worse[0] else []
+    over = np.flatnonzero(joint_over[0])
+    if over.size:
+        bits.append(", ".join(f"joint {j + 1} {_pct(c[j], c0[j], rise)}" for j in over) + f" (more than {rise:.0%})")
+    return bits
+
+
 def refusal(J, J0, C=None, C0=None, rows=None, rise_max: float = 0.0, val_rise: float = 0.0) -> str | None:
     """Why the guard refuses a set, in the user's words; None where it qualifies. J, J0: (nj,)
     validation J_e of the set and of the start; C, C0: (rows, nj) on the named rows, `rows` their
-    names ((scenario, metric) pairs). The decision is the guard's: every validation joint no
-    worse (or with `val_rise` > 0, `draws_pass`), and `rows_pass`."""
+    names ((scenario, metric) pairs). The decision is the guard's: `draws_pass` (every validation
+    joint no worse at val_rise = 0), and `rows_pass`."""
     J, J0 = np.asarray(J, float), np.asarray(J0, float)
     parts = []
     if val_rise > 0:
-        mean_worse, over = _row_failures(J[None], J0[None], val_rise)
-        bits = [f"mean over joints {_pct(J.mean(), J0.mean())}"] if mean_worse[0] else []
-        if over[0].any():
-            bits.append(", ".join(f"joint {j + 1} {_pct(J[j], J0[j], val_rise)}" for j in np.flatnonzero(over[0]))
-                        + f" (more than {val_rise:.0%})")
+        bits = _row_refusal(J, J0, val_rise)
         if bits:
             parts.append("validation J_e: " + ", ".join(bits))
     else:
@@ -159,15 +165,8 @@ def refusal(J, J0, C=None, C0=None, rows=None, rise_max: float = 0.0, val_rise: 
             parts.append("validation J_e worse on " + ", ".join(f"joint {j + 1} {_pct(J[j], J0[j])}" for j in bad))
     if C is not None:
         C, C0 = np.asarray(C, float), np.asarray(C0, float)
-        mean_worse, joint_over = _row_failures(C, C0, rise_max)
         for r in range(C.shape[0]):
-            bits = []
-            if mean_worse[r]:
-                bits.append(f"mean over joints {_pct(C[r].mean(), C0[r].mean())}")
-            over = np.flatnonzero(joint_over[r])
-            if over.size:
-                bits.append(", ".join(f"joint {j + 1} {_pct(C[r, j], C0[r, j], rise_max)}" for j in over)
-                            + f" (more than {rise_max:.0%})")
+            bits = _row_refusal(C[r], C0[r], rise_max)
             if bits:
                 parts.append(f"{' '.join(rows[r]) if rows else f'row {r}'}: " + ", ".join(bits))
     return "; ".join(parts) or None
