@@ -447,10 +447,6 @@ def test_guard_scenarios_refuse_a_set_better_on_the_draws_but_worse_on_a_named_s
         tune.settings_from_config(cfglib.load_config(overrides=['tune.guard_scenarios=["square", "nope"]']))
 
 
-def _stack_one(p):
-    return jax.tree_util.tree_map(lambda v: jnp.asarray(v)[None], p)
-
-
 def test_named_rows_bound_each_joint_and_each_rows_mean():
     start = _GuardP(_GuardLaw(jnp.array([1.0, 1.0, 1.0]), jnp.array([5.0, 5.0, 5.0])))
 
@@ -482,7 +478,7 @@ def test_named_rows_bound_each_joint_and_each_rows_mean():
         g = tune.guard(lambda p: checks(p)[:, 0], start, {"tuned": one(v)}, val_rise=rise)
         assert (g.label == "tuned") == kept, (v, rise)
         assert g.refused["tuned"] == vwhy.get((v, rise)), (v, rise)
-        J = checks(_stack_one(one(v)))[:, 0]
+        J = checks(tune.api._one(one(v)))[:, 0]
         assert bool(selection.draws_pass(J, np.ones(3), rise)[0]) == kept, (v, rise)
     # an extra set is scored beside the candidates (not mixed) and kept when it alone qualifies
     g = tune.guard(evaluate, start, {"tuned": one(3.0)}, ("beta1",), checks=checks, extra={"alt": one(2.0)},

@@ -82,7 +82,7 @@ def write_result(out, tag: str, controller: str, label: str, arm, cfg, settings,
               f"{label} of {settings.n_val_scenarios} check scenarios fell): mean "
               f"{np.mean(r.refinement['check_before_per_joint']):.5g} -> "
               f"{np.mean(r.refinement['check_after_per_joint']):.5g}")
-    searches = r.searches or (res,)
+    searches = r.searches
     for i, sr in enumerate(searches):
         print(f"{tag}{'' if len(searches) == 1 else f' restart {i + 1} of {len(searches)}'}: "
               f"{settings.ga.population} x {settings.ga.generations} generations, "

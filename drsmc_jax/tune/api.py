@@ -39,7 +39,7 @@ class TuneResult(NamedTuple):
     search: GAResult
     refinement: dict | None  # exact check-draw J before / after, steps
     stopped: bool  # stop_after ended the search early (resume from the checkpoint)
-    searches: tuple = ()  # every restart's GAResult (search is the first's)
+    searches: tuple  # every restart's GAResult (search is the first's)
 
 
 def run_provenance(cfg: dict, arm, start, actuator=None, actuator_id: str = "") -> dict:
