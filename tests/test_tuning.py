@@ -188,8 +188,10 @@ def test_named_guard_scenarios_score_the_start_as_simulate_runs_it(tmp_path, arm
     tune_controller.main(["--controller", "pid", "--out", str(tmp_path), "--no-progress"] + sets)
     closed = json.loads((tmp_path / "pid.json").read_text())["objective"]["closed_loop"]
     cl = closed["guard_scenarios"]
-    assert set(cl["square"]) == set(cl["sine"]) == {"J_e"}
-    assert set(cl["disturbance"]) == {"J_e", "M_p", "M_pp", "M_a"}
+    assert set(cl["square"]) == set(cl["sine"]) == {"J_e", "chattering"}
+    assert set(cl["disturbance"]) == {"J_e", "M_p", "M_pp", "M_a", "chattering"}
+    # chattering is reported beside the rows the guard holds (tune.guard_chattering = false)
+    assert all(v["guarded"] == (m != "chattering") for rows in cl.values() for m, v in rows.items())
     assert closed["guard_noise_seeds"] == 2
     # why each other set was refused, for the user who reads "kept the start"
     assert set(closed["refused"]) == set(closed["candidates"]) - {"start"} and closed["refused"]
@@ -206,7 +208,7 @@ def test_named_guard_scenarios_score_the_start_as_simulate_runs_it(tmp_path, arm
     cfg = cfglib.load_config(overrides=TINY + extra)
     s = tune.settings_from_config(cfg)
     for rows in cl.values():  # the guard's rule: each row's mean no worse, each joint within the bound
-        for v in rows.values():
+        for v in filter(lambda v: v["guarded"], rows.values()):
             t, s0 = np.array(v["tuned_per_joint"]), np.array(v["start_per_joint"])
             assert np.all(t <= s0 * (1 + s.guard_rise_max)) and t.mean() <= s0.mean() * (1 + 1e-6)
     # each row is the mean over noise seeds 0 and 1. The start's J_e on the square and the sine,
@@ -231,7 +233,7 @@ def test_named_guard_scenarios_score_the_start_as_simulate_runs_it(tmp_path, arm
         simulate.main(["--controller", "pid", "--scenario", "disturbance", "--seed", str(seed),
                        "--out", str(tmp_path / f"sim{seed}")] + sets)
         sim.append(json.loads((tmp_path / f"sim{seed}" / "pid_disturbance_default.json").read_text())["paper"])
-    for m in ("M_p", "M_pp", "M_a"):
+    for m in ("M_p", "M_pp", "M_a", "chattering"):  # chattering: the torque's, the same in both conventions
         np.testing.assert_allclose(cl["disturbance"][m]["start_per_joint"],
                                    np.mean([np.asarray(x[m]) for x in sim], 0), rtol=1e-5)
 
@@ -480,6 +482,18 @@ def test_named_rows_bound_each_joint_and_each_rows_mean():
         assert g.refused["tuned"] == vwhy.get((v, rise)), (v, rise)
         J = checks(tune.api._one(one(v)))[:, 0]
         assert bool(selection.draws_pass(J, np.ones(3), rise)[0]) == kept, (v, rise)
+    # a row `guarded` marks False is scored and reported but does not decide (the chattering rows)
+    def with_chatter(p):  # a second row, worse by 50 % on every joint where beta1 != 1
+        c = checks(p)
+        return np.concatenate([c, np.where(np.asarray(p.law.beta1) == 1.0, 1.0, 1.5)[:, None, :]], 1)
+
+    for held, kept in [((True, False), True), ((True, True), False)]:
+        with_chatter.guarded, with_chatter.rows = np.array(held), (("sq", "J_e"), ("sq", "chattering"))
+        g = tune.guard(evaluate, start, {"tuned": one(2.0)}, ("beta1",), checks=with_chatter, rise_max=0.05)
+        assert (g.label == "tuned") == kept and list(g.check_guarded) == list(held)
+        assert g.checks["tuned"].shape == (2, 3) and g.checks["tuned"][1, 0] == 1.5  # scored either way
+        assert g.refused["tuned"] == (None if kept else "sq chattering: mean over joints +50.0 %, joint 1 +50.0 %, "
+                                      "joint 2 +50.0 %, joint 3 +50.0 % (more than 5%)")
     # an extra set is scored beside the candidates (not mixed) and kept when it alone qualifies
     g = tune.guard(evaluate, start, {"tuned": one(3.0)}, ("beta1",), checks=checks, extra={"alt": one(2.0)},
                    rise_max=0.05)

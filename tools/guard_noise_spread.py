@@ -70,8 +70,9 @@ def paired(a, cfg, arm, settings):
     for i, f in enumerate(a.gains, 1):
         rise = 100 * (v[:, i] / v[:, 0] - 1)  # (seeds, rows, nj)
         mean_rise = 100 * (v[:, i].mean(-1) / v[:, 0].mean(-1) - 1)  # (seeds, rows)
-        ok = rows_pass(v[:, i], v[:, 0], rmax)  # (seeds,): the guard's rule on each seed
-        mean_ok = bool(rows_pass(v[:, i].mean(0), v[:, 0].mean(0), rmax))
+        held = checks.guarded  # the rows the guard holds (chattering only with tune.guard_chattering)
+        ok = rows_pass(v[:, i][:, held], v[:, 0][:, held], rmax)  # (seeds,): the guard's rule on each seed
+        mean_ok = bool(rows_pass(v[:, i].mean(0)[held], v[:, 0].mean(0)[held], rmax))
         print(f"{f}: the rows' verdict passes on {int(ok.sum())} of {a.seeds} seeds one by one "
               f"(seed {seeds[0]}: {'pass' if ok[0] else 'fail'}); on their mean: {'pass' if mean_ok else 'fail'}")
         print(f"  {'row':>20}  {'all seeds':>9}  {'mean over joints: first / min / max':>36}   per joint, first seed [min, max]")
@@ -80,7 +81,8 @@ def paired(a, cfg, arm, settings):
             pooled = 100 * (v[:, i, r].mean() / v[:, 0, r].mean() - 1)  # the mean over seeds and joints
             joints = " ".join(f"{rise[0, r, j]:+6.1f}[{rise[:, r, j].min():+.1f},{rise[:, r, j].max():+.1f}]"
                               for j in range(arm.nj))
-            print(f"  {name + ' ' + metric:>20}  {pooled:+9.2f}  {m[0]:+11.2f} / {m.min():+6.2f} / {m.max():+6.2f}          {joints}")
+            print(f"  {name + ' ' + metric:>20}  {pooled:+9.2f}  {m[0]:+11.2f} / {m.min():+6.2f} / {m.max():+6.2f}          {joints}"
+                  + ("" if held[r] else "   (reported, not guarded)"))
 
 
 if __name__ == "__main__":

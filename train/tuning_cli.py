@@ -97,15 +97,20 @@ def write_result(out, tag: str, controller: str, label: str, arm, cfg, settings,
     checks = {}
     if g.checks is not None:
         c0, c1 = g.checks["start"], g.checks[g.label]
+        held = np.ones(len(g.check_rows), bool) if g.check_guarded is None else g.check_guarded
         for i, (n, m) in enumerate(g.check_rows):  # Table 2's metrics in degrees, as train.simulate shows them
             checks.setdefault(n, {})[m] = {"start_per_joint": evaluate.display_value(m, c0[i]).tolist(),
                                            "tuned_per_joint": evaluate.display_value(m, c1[i]).tolist(),
-                                           "unit": evaluate.UNITS.get(m, "1")}
+                                           "unit": evaluate.UNITS.get(m, "1"), "guarded": bool(held[i])}
+
+        def line(guarded):
+            return ", ".join(f"{n} {m} {np.mean(v['start_per_joint']):.5g} -> {np.mean(v['tuned_per_joint']):.5g}"
+                             for n, rows in checks.items() for m, v in rows.items() if v["guarded"] == guarded)
         print(f"guard scenarios ({settings.law_w.errors} errors; mean over joints and noise seeds "
               f"0-{settings.guard_noise_seeds - 1}, start -> kept; no row's mean "
-              f"may be worse, nor any joint by more than {settings.guard_rise_max:.0%}): " + ", ".join(
-                  f"{n} {m} {np.mean(v['start_per_joint']):.5g} -> {np.mean(v['tuned_per_joint']):.5g}"
-                  for n, rows in checks.items() for m, v in rows.items()))
+              f"may be worse, nor any joint by more than {settings.guard_rise_max:.0%}): " + line(True))
+        if not held.all():
+            print("reported, not guarded (tune.guard_chattering = false): " + line(False))
     others = {k: v for k, v in (g.refused or {}).items() if k not in ("start", g.label)}
     if others:  # so a user who sees "kept the start" can tell what the search found and why it was refused
         print(f"the other sets scored beside the start (kept: {g.label}):")

@@ -14,6 +14,7 @@ import jax
 import numpy as np
 
 from drsmc_jax import controllers, objectives
+from drsmc_jax.metrics import chattering as torque_chattering
 from drsmc_jax.controllers import base as cbase
 from drsmc_jax.tune.gradient import refine
 from drsmc_jax.tune.search import GAResult, flatten, run_search
@@ -67,12 +68,14 @@ class NamedChecks:
     """What the guard also scores (each row's mean no worse, each joint within tune.guard_rise_max):
     each named scenario's J_e and, for one with a disturbance, Table 2's M_p, M_p-p and M_a (in
     J_e's error convention), as train.simulate computes them at the scenario's own horizon, each
-    the mean over sensor-noise seeds 0 .. tune.guard_noise_seeds - 1. Not in the paper: J_e barely
-    sees the disturbance's onset peak (on Table 2's scenario 85 % of it is J3, the last 0.1 s), and
-    a set with a lower J_e there raised joint 3's M_p 25 %. Several seeds because M_p, a peak, moves
-    with the noise: a set kept on seed 0 alone passed the rows on 3 of seeds 0-7.
-    `rows`: (scenario, metric) per row; called with params of (P, nj) leaves -> (P, rows, nj),
-    inf where any seed diverged."""
+    the mean over sensor-noise seeds 0 .. tune.guard_noise_seeds - 1. Each scenario's torque
+    chattering (Nm/step) is a row too, held only with tune.guard_chattering and else reported.
+    Not in the paper: J_e barely sees the disturbance's onset peak (on Table 2's scenario 85 % of
+    it is J3, the last 0.1 s), and a set with a lower J_e there raised joint 3's M_p 25 %. Several
+    seeds because M_p, a peak, moves with the noise: a set kept on seed 0 alone passed the rows on
+    3 of seeds 0-7.
+    `rows`: (scenario, metric) per row; `guarded`: (rows,) bool, the rows the guard holds; called
+    with params of (P, nj) leaves -> (P, rows, nj), inf where any seed diverged."""
 
     def __init__(self, arm, cfg: dict, settings: TuneSettings, controller: str, actuator=None):
         from drsmc_jax import evaluate
@@ -91,8 +94,10 @@ class NamedChecks:
                 by_horizon[T] = jax.jit(jax.vmap(run, in_axes=(0, None)))
             metrics = TABLE2 if spec.has_disturbance else ()
             self._runs.append((by_horizon[T], spec, metrics))
-            rows += [(name, "J_e")] + [(name, m) for m in metrics]
+            rows += [(name, "J_e")] + [(name, m) for m in metrics] + [(name, CHATTER)]
         self.rows = tuple(rows)
+        # the chattering rows are always reported; the guard holds them only with tune.guard_chattering
+        self.guarded = np.array([m != CHATTER or settings.guard_chattering for _, m in rows])
         self._draws = [self._draw(k) for k in range(settings.guard_noise_seeds)]
 
     def _draw(self, seed: int) -> list:
@@ -121,13 +126,15 @@ class NamedChecks:
             tr = f(params, sc)
             J, _ = objectives.law_objective(tr, arm.dt, self._w, np.asarray(arm.rated_torque))
             m = self._evaluate.scenario_metrics(tr, spec, arm.dt, self._w.errors) if metrics else {}
-            vals = np.stack([np.asarray(J)] + [m[k] for k in metrics], 1)  # (batch, rows, nj)
+            vals = np.stack([np.asarray(J)] + [m[k] for k in metrics] + [np.asarray(torque_chattering(tr.tau))],
+                            1)  # (batch, rows, nj)
             rows.append(np.where(np.asarray(tr.diverged)[:, None, None], np.inf, vals))
         out = np.concatenate(rows, 1)
         return np.where(np.isfinite(out), out, np.inf)
 
 
 TABLE2 = ("M_p", "M_pp", "M_a")  # the metrics a guard scenario with a disturbance also holds
+CHATTER = "chattering"  # each guard scenario's torque chattering row (tune.guard_chattering)
 
 
 def named_checks(arm, cfg: dict, settings: TuneSettings, controller: str, actuator=None):

@@ -186,6 +186,7 @@ class GuardResult(NamedTuple):
     check_rows: tuple | None = None  # what each of those C rows is (checks.rows, e.g. ("square", "J_e"))
     refused: dict | None = None  # label -> why the guard refused it (`refusal`), None where it qualified
     sets: dict | None = None  # label -> the params scored under it ((nj,) leaves)
+    check_guarded: np.ndarray | None = None  # (C,) bool: the rows the guard held (the others are reported)
 
 
 def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None, extra: dict | None = None,
@@ -203,20 +204,23 @@ def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None, extra
     draws: each row's mean over joints must be no worse, and each joint may rise by at most
     `rise_max` (relative; 0: none). `extra` (label -> params) are scored beside the candidates
     but not mixed (the named guard's alternatives). `val_rise` > 0 loosens the validation draws'
-    rule the same way (draws_pass; tune.val_rise_max)."""
+    rule the same way (draws_pass; tune.val_rise_max). Rows that `checks.guarded` (C,) marks False
+    are scored and reported but do not decide (NamedChecks' chattering rows)."""
     labels = ["start"] + list(candidates) + list(extra or {})
     plist = [start] + list(candidates.values()) + list((extra or {}).values())
     J = np.asarray(evaluate(_stack(plist)))
     J = np.where(np.isfinite(J), J, np.inf)
     C = None if checks is None else np.asarray(checks(_stack(plist)))
+    held = None
     if C is not None:
         C = np.where(np.isfinite(C), C, np.inf)
+        held = np.asarray(getattr(checks, "guarded", np.ones(C.shape[1], bool)), bool)
     if mix_fields:
         mixes = {}
         for i, (lab, p, Jc) in enumerate(zip(labels[1:len(candidates) + 1], plist[1:], J[1:]), 1):
             keep = Jc <= J[0]
             if C is not None:
-                keep = keep & np.all(C[i] <= C[0], axis=0)
+                keep = keep & np.all(C[i][held] <= C[0][held], axis=0)
             if keep.any() and not keep.all():
                 mixes[f"{lab} on joints {(np.flatnonzero(keep) + 1).tolist()}, start elsewhere"] = cbase.replace(
                     start, **{f: jnp.where(keep, jnp.asarray(cbase.get(p, f)), jnp.asarray(cbase.get(start, f)))
@@ -234,12 +238,13 @@ def guard(evaluate, start, candidates: dict, mix_fields=None, checks=None, extra
         # departure from a strict per-joint rule (measured, results/tuning_seeds/notes.md): on the
         # coupled arm no DRSMC set of three GA seeds held all 30 rows x joints, while sets that
         # improve every row's mean traded a few per cent on one joint
-        ok &= rows_pass(C, C[0], rise_max)
+        ok &= rows_pass(C[:, held], C[0][held], rise_max)
     score = np.where(ok, log_score(J), np.inf)
     i = int(np.argmin(score)) if np.any(np.isfinite(score)) else 0
     rows = None if C is None else getattr(checks, "rows", tuple(("check", str(r)) for r in range(C.shape[1])))
-    refused = {lab: refusal(J[k], J[0], None if C is None else C[k], None if C is None else C[0], rows, rise_max,
-                            val_rise)
+    held_rows = None if C is None else [r for r, h in zip(rows, held) if h]
+    refused = {lab: refusal(J[k], J[0], None if C is None else C[k][held], None if C is None else C[0][held],
+                            held_rows, rise_max, val_rise)
                for k, lab in enumerate(labels)}
     return GuardResult(plist[i], labels[i], J[0], J[i], dict(zip(labels, J)),
-                       None if C is None else dict(zip(labels, C)), rows, refused, dict(zip(labels, plist)))
+                       None if C is None else dict(zip(labels, C)), rows, refused, dict(zip(labels, plist)), held)

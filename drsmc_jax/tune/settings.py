@@ -81,6 +81,7 @@ class TuneSettings:
     guard_shrinks: tuple  # the pick moved back toward the start by these factors, also scored there
     guard_rise_max: float  # the most one joint of a named row may rise (relative), each row's mean no worse
     guard_noise_seeds: int  # the named rows are means over sensor-noise seeds 0 .. this - 1
+    guard_chattering: bool  # each named scenario also holds a torque-chattering row [Nm/step]
     law_train_score: str  # the law stage's fitness over draws: "mean" (J_e) or "relative" (J_e / start's)
     restarts: int  # searches per stage, each on its own seed, all guarded together (1: the paper's one run)
     val_rise_max: float  # the validation draws' rule: 0 every joint no worse; else mean no worse, joints within
@@ -120,7 +121,8 @@ def settings_from_config(cfg: dict) -> TuneSettings:
             optimizer=str(t["optimizer"]), cma_std=float(t["cma_std"]),
             guard_scenarios=tuple(str(n) for n in t["guard_scenarios"]), guard_pool=int(t["guard_pool"]),
             guard_shrinks=tuple(float(a) for a in t["guard_shrinks"]), guard_rise_max=float(t["guard_rise_max"]),
-            guard_noise_seeds=int(t["guard_noise_seeds"]), law_train_score=str(t["law_train_score"]),
+            guard_noise_seeds=int(t["guard_noise_seeds"]), guard_chattering=bool(t["guard_chattering"]),
+            law_train_score=str(t["law_train_score"]),
             restarts=int(t["restarts"]), val_rise_max=float(t["val_rise_max"]))
         objectives.check_errors(s.law_w)
     except (TypeError, ValueError) as exc:
