@@ -14,8 +14,8 @@ import jax
 import numpy as np
 
 from drsmc_jax import controllers, objectives
-from drsmc_jax.metrics import chattering as torque_chattering
 from drsmc_jax.controllers import base as cbase
+from drsmc_jax.metrics import chattering as torque_chattering
 from drsmc_jax.tune.gradient import refine
 from drsmc_jax.tune.search import GAResult, flatten, run_search
 from drsmc_jax.tune.selection import GuardResult, alternatives, guard, ranked, same_genes
