@@ -65,12 +65,12 @@ def paired(a, cfg, arm, settings):
     seeds = range(a.first_seed, a.first_seed + a.seeds)
     v = np.stack([checks.with_noise_seed(k)(stacked) for k in seeds])  # (seeds, 1 + files, rows, nj)
     rmax = settings.guard_rise_max
+    held = checks.guarded  # the rows the guard holds (chattering only with tune.guard_chattering)
     print(f"paired against the defaults, sensor-noise seeds {seeds[0]}-{seeds[-1]}: rise = file / defaults - 1 on the "
           f"same seed [%]; guard bound per joint {100 * rmax:g} %")
     for i, f in enumerate(a.gains, 1):
         rise = 100 * (v[:, i] / v[:, 0] - 1)  # (seeds, rows, nj)
         mean_rise = 100 * (v[:, i].mean(-1) / v[:, 0].mean(-1) - 1)  # (seeds, rows)
-        held = checks.guarded  # the rows the guard holds (chattering only with tune.guard_chattering)
         ok = rows_pass(v[:, i][:, held], v[:, 0][:, held], rmax)  # (seeds,): the guard's rule on each seed
         mean_ok = bool(rows_pass(v[:, i].mean(0)[held], v[:, 0].mean(0)[held], rmax))
         print(f"{f}: the rows' verdict passes on {int(ok.sum())} of {a.seeds} seeds one by one "

@@ -97,7 +97,7 @@ def write_result(out, tag: str, controller: str, label: str, arm, cfg, settings,
     checks = {}
     if g.checks is not None:
         c0, c1 = g.checks["start"], g.checks[g.label]
-        held = np.ones(len(g.check_rows), bool) if g.check_guarded is None else g.check_guarded
+        held = g.check_guarded  # guard() sets it wherever it scored checks
         for i, (n, m) in enumerate(g.check_rows):  # Table 2's metrics in degrees, as train.simulate shows them
             checks.setdefault(n, {})[m] = {"start_per_joint": evaluate.display_value(m, c0[i]).tolist(),
                                            "tuned_per_joint": evaluate.display_value(m, c1[i]).tolist(),
