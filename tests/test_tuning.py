@@ -551,6 +551,36 @@ def test_boundary_layer_bound_makes_chattering_laws_infeasible(arm):
     assert np.all(np.isfinite(J))
 
 
+def test_law_observer_holds_the_observer_gains_where_asked(arm):
+    from drsmc_jax.actuator import ideal
+    act = ideal(arm.rated_torque)  # any actuator model in the loop counts for "auto"
+    betas = {"beta1", "beta2", "beta3"}
+
+    def names(mode, controller="drsmc", actuator=None, bounds=None):
+        cfg = cfglib.load_config(overrides=TINY + [f"tune.law_observer={mode}"])
+        st = tune.law_stage(arm, cfg, controller, tune.settings_from_config(cfg), actuator=actuator, bounds=bounds)
+        return st, set(st.space.names)
+
+    cfg = cfglib.load_config(overrides=TINY)
+    table = set(cfg["tune"]["bounds"]["drsmc"])
+    assert betas <= table
+    assert names("cotune")[1] == table and names("cotune", actuator=act)[1] == table
+    assert names("auto")[1] == table and names("auto", actuator=act)[1] == table - betas
+    st, held = names("hold")
+    assert held == table - betas and names("hold", "ladrc")[1] == {"kp", "kd"}
+    assert names("hold", "pid")[1] == set(cfg["tune"]["bounds"]["pid"])
+    # whatever the genes, a held stage runs the start's observer and searches the law
+    genes = jax.random.uniform(jax.random.PRNGKey(1), (3, arm.nj, len(st.space.names)))
+    p = tune.stage_params(st, genes)
+    for f in betas:
+        np.testing.assert_array_equal(np.asarray(cbase.get(p, f)), np.broadcast_to(cbase.get(st.base, f), (3, arm.nj)))
+    assert not np.allclose(np.asarray(cbase.get(p, "k"))[0], np.asarray(cbase.get(p, "k"))[1])
+    # an explicit table (the pipeline's joint fine-tune) is searched as given
+    assert betas <= names("hold", actuator=act, bounds=tune.joint_bounds(cfg, "drsmc"))[1]
+    with pytest.raises(cfglib.ConfigError, match="tune\\.law_observer"):
+        tune.settings_from_config(cfglib.load_config(overrides=["tune.law_observer=sometimes"]))
+
+
 def test_resume_refuses_any_changed_setting_and_names_it(tmp_path, capsys):
     """A checkpoint resumes only the run that wrote it: objective weights, friction mode
     and start gains all change the result, so each refusal names what changed."""

@@ -14,6 +14,7 @@ from drsmc_jax.loop import Scenario
 
 LAW_TRAIN_SCORES = ("mean", "relative")
 DIST_DRAWS = ("random", "stratified")
+LAW_OBSERVERS = ("auto", "cotune", "hold")
 
 
 class TrainDist(NamedTuple):
@@ -85,6 +86,12 @@ class TuneSettings:
     law_train_score: str  # the law stage's fitness over draws: "mean" (J_e) or "relative" (J_e / start's)
     restarts: int  # searches per stage, each on its own seed, all guarded together (1: the paper's one run)
     val_rise_max: float  # the validation draws' rule: 0 every joint no worse; else mean no worse, joints within
+    law_observer: str  # the law stage and the observer gains: "cotune", "hold" or "auto" (see holds_observer)
+
+    def holds_observer(self, actuator=None) -> bool:
+        """Whether the law stage leaves the observer gains of its table at the start's: "hold"
+        always, "cotune" never, "auto" with an actuator model in the loop (see default.toml)."""
+        return self.law_observer == "hold" or (self.law_observer == "auto" and actuator is not None)
 
     def eso_floor(self, controller: str) -> float:
         """The observer floor of `controller` (beta3 / beta2, rad/s; 0: none)."""
@@ -123,7 +130,8 @@ def settings_from_config(cfg: dict) -> TuneSettings:
             guard_shrinks=tuple(float(a) for a in t["guard_shrinks"]), guard_rise_max=float(t["guard_rise_max"]),
             guard_noise_seeds=int(t["guard_noise_seeds"]), guard_chattering=bool(t["guard_chattering"]),
             law_train_score=str(t["law_train_score"]),
-            restarts=int(t["restarts"]), val_rise_max=float(t["val_rise_max"]))
+            restarts=int(t["restarts"]), val_rise_max=float(t["val_rise_max"]),
+            law_observer=str(t["law_observer"]))
         objectives.check_errors(s.law_w)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"config [tune]: {exc}") from exc
@@ -131,7 +139,8 @@ def settings_from_config(cfg: dict) -> TuneSettings:
         raise ConfigError("config [tune]: n_scenarios, n_val_scenarios, unroll >= 1 and horizon_s > 0 required")
     for field, v, choices in (("tune.optimizer", s.optimizer, optim.OPTIMIZERS), ("tune.loop", s.loop, fused.LOOPS),
                               ("tune.train.dist_draw", s.train.dist_draw, DIST_DRAWS),
-                              ("tune.law_train_score", s.law_train_score, LAW_TRAIN_SCORES)):
+                              ("tune.law_train_score", s.law_train_score, LAW_TRAIN_SCORES),
+                              ("tune.law_observer", s.law_observer, LAW_OBSERVERS)):
         if v not in choices:
             raise ConfigError(f"config field '{field}' must be one of {list(choices)}, got {v!r}")
     if not 0 < s.cma_std <= 1:

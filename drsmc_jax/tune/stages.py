@@ -220,6 +220,14 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
                  lambda key: data(key, settings.refine_scenarios), feasible)
 
 
+def without_observer(cfg: dict, table: str, params_type) -> dict:
+    """[tune.bounds.<table>] less the observer's fields (tune.law_observer = "hold"): the law
+    stage then runs the observer it starts from, as Sec. 3.1 orders the stages."""
+    b = cfg["tune"]["bounds"].get(table) or {}
+    leaves = set(cbase.leaf_names(params_type))
+    return {k: v for k, v in b.items() if k not in leaves or cbase.part_of(params_type, k) != "eso"}
+
+
 def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None, table: str | None = None,
               smooth: bool = False, actuator=None, sharding=None, surrogate: bool = True,
               bounds: dict | None = None) -> Stage:
@@ -230,6 +238,8 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     surrogate=False the law as it runs (for gradient diagnostics)."""
     ctrl = controllers.make(controller, arm)
     base = default_gains(cfg, ctrl, arm.nj, arm) if base is None else base
+    if bounds is None and settings.holds_observer(actuator):
+        bounds = without_observer(cfg, table or controller, ctrl.params_type)
     space = space_for(cfg, table or controller, ctrl.params_type, arm.nj, bounds)
     horizon = int(round(settings.horizon_s / arm.dt))
     q0 = q0_from_config(cfg, arm)
@@ -261,7 +271,8 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     # The observer floor guards tuning on the ideal plant, where J_e's effort term would trade the
     # observer for a quieter torque; with an actuator model in the loop its delay prices a fast
     # observer itself (measured on the twin: with the floor the network-tuned DRSMC kept its
-    # 300 rad/s defaults and overshot 3.1 %, without it 0.47 %), so there the floor is off.
+    # 300 rad/s defaults and overshot 3.1 %, without it 0.47 %), so there the floor is off. There
+    # tune.law_observer = "auto" holds the observer in this stage; the joint fine-tune searches it.
     floor = settings.eso_floor(controller) if actuator is None else 0.0
 
     def feasible(params):
