@@ -557,7 +557,7 @@ def test_law_observer_holds_the_observer_gains_where_asked(arm):
     betas = {"beta1", "beta2", "beta3"}
 
     def names(mode, controller="drsmc", actuator=None, bounds=None):
-        cfg = cfglib.load_config(overrides=TINY + [f"tune.law_observer={mode}"])
+        cfg = cfglib.load_config(overrides=TINY + [f"tune.law_observer.{controller}={mode}"])
         st = tune.law_stage(arm, cfg, controller, tune.settings_from_config(cfg), actuator=actuator, bounds=bounds)
         return st, set(st.space.names)
 
@@ -568,7 +568,10 @@ def test_law_observer_holds_the_observer_gains_where_asked(arm):
     assert names("auto")[1] == table and names("auto", actuator=act)[1] == table - betas
     st, held = names("hold")
     assert held == table - betas and names("hold", "ladrc")[1] == {"kp", "kd"}
-    assert names("hold", "pid")[1] == set(cfg["tune"]["bounds"]["pid"])
+    # the shipped modes: DRSMC holds through an actuator model, LADRC always co-tunes
+    s = tune.settings_from_config(cfg)
+    assert s.holds_observer("drsmc", act) and not s.holds_observer("drsmc")
+    assert not s.holds_observer("ladrc", act) and not s.holds_observer("pid", act)
     # whatever the genes, a held stage runs the start's observer and searches the law
     genes = jax.random.uniform(jax.random.PRNGKey(1), (3, arm.nj, len(st.space.names)))
     p = tune.stage_params(st, genes)
@@ -577,8 +580,8 @@ def test_law_observer_holds_the_observer_gains_where_asked(arm):
     assert not np.allclose(np.asarray(cbase.get(p, "k"))[0], np.asarray(cbase.get(p, "k"))[1])
     # an explicit table (the pipeline's joint fine-tune) is searched as given
     assert betas <= names("hold", actuator=act, bounds=tune.joint_bounds(cfg, "drsmc"))[1]
-    with pytest.raises(cfglib.ConfigError, match="tune\\.law_observer"):
-        tune.settings_from_config(cfglib.load_config(overrides=["tune.law_observer=sometimes"]))
+    with pytest.raises(cfglib.ConfigError, match="tune\\.law_observer\\.drsmc"):
+        tune.settings_from_config(cfglib.load_config(overrides=["tune.law_observer.drsmc=sometimes"]))
 
 
 def test_resume_refuses_any_changed_setting_and_names_it(tmp_path, capsys):

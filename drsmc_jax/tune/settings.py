@@ -86,12 +86,13 @@ class TuneSettings:
     law_train_score: str  # the law stage's fitness over draws: "mean" (J_e) or "relative" (J_e / start's)
     restarts: int  # searches per stage, each on its own seed, all guarded together (1: the paper's one run)
     val_rise_max: float  # the validation draws' rule: 0 every joint no worse; else mean no worse, joints within
-    law_observer: str  # the law stage and the observer gains: "cotune", "hold" or "auto" (see holds_observer)
+    law_observer: tuple  # ((law with an ESO, "cotune" | "hold" | "auto"), ...): see holds_observer
 
-    def holds_observer(self, actuator=None) -> bool:
-        """Whether the law stage leaves the observer gains of its table at the start's: "hold"
-        always, "cotune" never, "auto" with an actuator model in the loop (see default.toml)."""
-        return self.law_observer == "hold" or (self.law_observer == "auto" and actuator is not None)
+    def holds_observer(self, controller: str, actuator=None) -> bool:
+        """Whether `controller`'s law stage leaves the observer gains of its table at the start's:
+        "hold" always, "cotune" never, "auto" with an actuator model in the loop (default.toml)."""
+        mode = dict(self.law_observer).get(controller, "cotune")
+        return mode == "hold" or (mode == "auto" and actuator is not None)
 
     def eso_floor(self, controller: str) -> float:
         """The observer floor of `controller` (beta3 / beta2, rad/s; 0: none)."""
@@ -131,7 +132,7 @@ def settings_from_config(cfg: dict) -> TuneSettings:
             guard_noise_seeds=int(t["guard_noise_seeds"]), guard_chattering=bool(t["guard_chattering"]),
             law_train_score=str(t["law_train_score"]),
             restarts=int(t["restarts"]), val_rise_max=float(t["val_rise_max"]),
-            law_observer=str(t["law_observer"]))
+            law_observer=tuple((str(k), str(v)) for k, v in t["law_observer"].items()))
         objectives.check_errors(s.law_w)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"config [tune]: {exc}") from exc
@@ -140,7 +141,7 @@ def settings_from_config(cfg: dict) -> TuneSettings:
     for field, v, choices in (("tune.optimizer", s.optimizer, optim.OPTIMIZERS), ("tune.loop", s.loop, fused.LOOPS),
                               ("tune.train.dist_draw", s.train.dist_draw, DIST_DRAWS),
                               ("tune.law_train_score", s.law_train_score, LAW_TRAIN_SCORES),
-                              ("tune.law_observer", s.law_observer, LAW_OBSERVERS)):
+                              *((f"tune.law_observer.{k}", v, LAW_OBSERVERS) for k, v in s.law_observer)):
         if v not in choices:
             raise ConfigError(f"config field '{field}' must be one of {list(choices)}, got {v!r}")
     if not 0 < s.cma_std <= 1:
@@ -151,6 +152,9 @@ def settings_from_config(cfg: dict) -> TuneSettings:
         if k not in ("ladrc", "drsmc") or v < 0:
             raise ConfigError(f"config field 'tune.eso_dist_bw_min.{k}' must name a law with an ESO "
                               f"(ladrc, drsmc) and be >= 0, got {v}")
+    for k, _ in s.law_observer:
+        if k not in ("ladrc", "drsmc"):
+            raise ConfigError(f"config field 'tune.law_observer.{k}' must name a law with an ESO (ladrc, drsmc)")
     if s.restarts < 1:
         raise ConfigError(f"config field 'tune.restarts' must be >= 1, got {s.restarts}")
     if s.guard_pool < 0:

@@ -238,7 +238,7 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     surrogate=False the law as it runs (for gradient diagnostics)."""
     ctrl = controllers.make(controller, arm)
     base = default_gains(cfg, ctrl, arm.nj, arm) if base is None else base
-    if bounds is None and settings.holds_observer(actuator):
+    if bounds is None and settings.holds_observer(controller, actuator):
         bounds = without_observer(cfg, table or controller, ctrl.params_type)
     space = space_for(cfg, table or controller, ctrl.params_type, arm.nj, bounds)
     horizon = int(round(settings.horizon_s / arm.dt))
@@ -272,7 +272,7 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     # observer for a quieter torque; with an actuator model in the loop its delay prices a fast
     # observer itself (measured on the twin: with the floor the network-tuned DRSMC kept its
     # 300 rad/s defaults and overshot 3.1 %, without it 0.47 %), so there the floor is off. There
-    # tune.law_observer = "auto" holds the observer in this stage; the joint fine-tune searches it.
+    # DRSMC's tune.law_observer = "auto" holds the observer in this stage; the fine-tune searches it.
     floor = settings.eso_floor(controller) if actuator is None else 0.0
 
     def feasible(params):
