@@ -222,7 +222,7 @@ def bench_ga(arm, cfg, name: str, repeats: int = 3, unroll: int | None = None, l
     if unroll is not None:
         settings = dataclasses.replace(settings, unroll=unroll)
     stages = []
-    if name in ("ladrc", "drsmc"):
+    if name in tune.HAS_ESO:
         stages.append(("eso", tune.eso_stage(arm, cfg, name, settings)))
     stages.append(("law", tune.law_stage(arm, cfg, name, settings)))
     out = {}

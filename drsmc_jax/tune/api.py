@@ -19,11 +19,10 @@ from drsmc_jax.metrics import chattering as torque_chattering
 from drsmc_jax.tune.gradient import refine
 from drsmc_jax.tune.search import GAResult, flatten, run_search
 from drsmc_jax.tune.selection import GuardResult, alternatives, guard, ranked, same_genes
-from drsmc_jax.tune.settings import TuneSettings
+from drsmc_jax.tune.settings import HAS_ESO, TuneSettings
 from drsmc_jax.tune.space import encode, stage_params
 from drsmc_jax.tune.stages import Stage, eso_stage, fixed_batches, law_stage
 
-HAS_ESO = ("ladrc", "drsmc")
 START_GENES = " (the start's own genes)"  # suffix of a pick label where the search found nothing better
 
 # settings that change how a run is computed or reported, not what the search finds

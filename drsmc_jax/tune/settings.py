@@ -15,6 +15,7 @@ from drsmc_jax.loop import Scenario
 LAW_TRAIN_SCORES = ("mean", "relative")
 DIST_DRAWS = ("random", "stratified")
 LAW_OBSERVERS = ("auto", "cotune", "hold")
+HAS_ESO = ("ladrc", "drsmc")  # the laws with an extended state observer
 
 
 class TrainDist(NamedTuple):
@@ -149,11 +150,11 @@ def settings_from_config(cfg: dict) -> TuneSettings:
     if s.bl_gain_max < 0:
         raise ConfigError(f"config field 'tune.bl_gain_max' must be >= 0, got {s.bl_gain_max}")
     for k, v in s.eso_dist_bw_min:
-        if k not in ("ladrc", "drsmc") or v < 0:
+        if k not in HAS_ESO or v < 0:
             raise ConfigError(f"config field 'tune.eso_dist_bw_min.{k}' must name a law with an ESO "
                               f"(ladrc, drsmc) and be >= 0, got {v}")
     for k, _ in s.law_observer:
-        if k not in ("ladrc", "drsmc"):
+        if k not in HAS_ESO:
             raise ConfigError(f"config field 'tune.law_observer.{k}' must name a law with an ESO (ladrc, drsmc)")
     if s.restarts < 1:
         raise ConfigError(f"config field 'tune.restarts' must be >= 1, got {s.restarts}")

@@ -24,7 +24,7 @@ from drsmc_jax.controllers import base as cbase
 from drsmc_jax.linalg import spd_solve
 from drsmc_jax.loop import ALL_FIELDS, Trace, make_rollout
 from drsmc_jax.nominal import make_nominal
-from drsmc_jax.tune.settings import TuneSettings, sample_scenarios
+from drsmc_jax.tune.settings import HAS_ESO, TuneSettings, sample_scenarios
 from drsmc_jax.tune.space import _feasible, assemble, space_for
 
 
@@ -132,7 +132,7 @@ def _excitation(arm, cfg, horizon, unroll: int, use_fused: bool = False):
 
 def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None, sharding=None) -> Stage:
     """Tune (beta1, beta2, beta3[, b0]) of `controller`'s ESO under J (Eq. 25)."""
-    if controller not in ("ladrc", "drsmc"):
+    if controller not in HAS_ESO:
         raise ConfigError(f"controller {controller!r} has no ESO to tune (use ladrc or drsmc)")
     ctrl = controllers.make(controller, arm)
     base = default_gains(cfg, ctrl, arm.nj, arm) if base is None else base
