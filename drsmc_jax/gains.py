@@ -119,7 +119,7 @@ def _schema_problems(errors) -> list[str]:
             out.append(f"field '{field}': {err.message}")
             continue
         out.append(f"field '{field}': got {_got(err.instance)}, expected {exp}")
-    return out
+    return list(dict.fromkeys(out))  # the schema's branches report one missing field once each
 
 
 def _run_dtype(dtype=None):
@@ -235,6 +235,16 @@ def save_gains(path, ctrl: base.Controller, params, joint_names, *, objective=No
     except GainsError as exc:
         raise GainsError(f"not writing gains file '{path}': {exc}") from exc
     return io_util.write_json_atomic(path, doc)
+
+
+def file_controller(path) -> str | None:
+    """The controller a gains file names, or None where it cannot be read (load_gains then
+    says why): lets a CLI take the controller from the file when none is given."""
+    try:
+        c = json.loads(pathlib.Path(path).read_text()).get("controller")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return c if isinstance(c, str) else None
 
 
 def load_gains(path, ctrl: base.Controller, nj, *, joint_names=None, dtype=None):

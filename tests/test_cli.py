@@ -89,3 +89,29 @@ def test_gains_files_of_two_tuning_runs_get_distinct_output_names(tmp_path):
     assert simulate._origin(b) == "seed1-drsmc"
     assert simulate._origin(tmp_path / "my gains" / "x.json") == "my_gains-x"
     assert simulate._origin(None) == "default"
+
+
+def test_simulate_takes_the_controller_from_the_gains_file(tmp_path):
+    # the tuners' "to inspect: python -m train.simulate --gains FILE" must run the file's law
+    names = ("pid", "ladrc", "smc", "drsmc")
+    f = tmp_path / "drsmc.json"
+    f.write_text(json.dumps({"schema": "drsmc-gains/1", "controller": "drsmc", "params": {}}))
+    assert simulate.controller_for(None, str(f), names) == "drsmc"
+    assert simulate.controller_for("ladrc", str(f), names) == "ladrc"  # asked wins; load_gains refuses the file
+    assert simulate.controller_for(None, None, names) == "pid"
+    for text in ("{not json", json.dumps([1, 2]), json.dumps({"controller": "nope"}), json.dumps({"controller": 3})):
+        f.write_text(text)
+        assert simulate.controller_for(None, str(f), names) == "pid"  # then load_gains says what is wrong
+    assert simulate.controller_for(None, str(tmp_path / "missing.json"), names) == "pid"
+
+
+def test_a_missing_field_is_reported_once(tmp_path):
+    from drsmc_jax.gains import GainsError, check_gains_doc
+    from drsmc_jax import controllers
+    arm = cfglib.arm_from_config(cfglib.load_config())
+    with pytest.raises(GainsError) as exc:
+        check_gains_doc({"controller": "pid", "gains": {}}, controllers.make("pid", arm), arm)
+    msg = str(exc.value)
+    for field in ("schema", "joints", "params"):
+        assert msg.count(f"missing field '{field}'") == 1, msg
+    assert "unknown field 'gains'" in msg

@@ -262,8 +262,10 @@ CLI_CASES = [
     pytest.param(lambda t, g: ["--gains", _bad_gains_file(t, g, _set(("params", "kp"), "abc"))], "'params.kp'",
                  id="gains-abc"),
     pytest.param(lambda t, g: ["--gains", _bad_gains_file(t, g, _pop("joints"))], "'joints'", id="gains-no-joints"),
-    # not yet: a wrong joint name at the CLI; train/simulate.py calls load_gains(path, ctrl, arm.nj),
-    # which can check the count only (pass `arm` to check the names).
+    pytest.param(lambda t, g: ["--gains", _bad_gains_file(t, g, _set(("joints", 2), "elbow"))], "'joints[2]'",
+                 id="gains-joint-name"),
+    pytest.param(lambda t, g: ["--controller", "smc", "--gains", _bad_gains_file(t, g, lambda d: None)],
+                 "the file is for controller 'pid', not 'smc'", id="gains-other-controller"),
 ]
 
 

@@ -1,6 +1,7 @@
 """Simulate one controller on one scenario; print per-joint metrics, save a plot.
 
     python -m train.simulate [--controller pid] [--gains FILE] [--scenario square]
+    python -m train.simulate --gains runs/tune/drsmc.json   # the controller the file names
     python -m train.simulate --compare [--gains-dir DIR] [--scenario disturbance]
 
 --compare runs every registered controller on the same scenario in one
@@ -19,7 +20,8 @@ from train import common
 def build_parser(names=common.CONTROLLERS):
     """`names`: the --controller choices (main passes the live registry)."""
     p = common.base_parser(__doc__, prog="python -m train.simulate")
-    p.add_argument("--controller", default="pid", choices=names, help="controller to run")
+    p.add_argument("--controller", default=None, choices=names,
+                   help="controller to run (default: the one --gains names, else pid)")
     p.add_argument("--gains", default=None, help="gains JSON (default: the config's [gains.<controller>])")
     p.add_argument("--scenario", default="square", help="scenario name from the config (square, sine, disturbance)")
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
@@ -43,7 +45,7 @@ import numpy as np  # noqa: E402
 
 from drsmc_jax import config as cfglib  # noqa: E402
 from drsmc_jax import controllers, evaluate, io_util, metrics, plots  # noqa: E402
-from drsmc_jax.gains import GainsError, load_gains  # noqa: E402
+from drsmc_jax.gains import GainsError, file_controller, load_gains  # noqa: E402
 from drsmc_jax.controllers.base import combine  # noqa: E402
 from drsmc_jax.loop import make_rollout  # noqa: E402
 from train.common import fail  # noqa: E402
@@ -152,6 +154,15 @@ def compare(cfg, arm, scenario_name: str, *, out, gains_dir=None, seed: int = 0,
     return per
 
 
+def controller_for(asked, gains, names) -> str:
+    """--controller, else the controller the --gains file names, else pid. A file naming
+    another controller than the one asked is load_gains' error to report."""
+    if asked is not None:
+        return asked
+    named = file_controller(gains) if gains else None
+    return named if named in names else "pid"
+
+
 def main(argv=None) -> dict:
     args = build_parser(controllers.names()).parse_args(argv)
     try:
@@ -162,6 +173,7 @@ def main(argv=None) -> dict:
         if args.compare:
             return compare(cfg, arm, args.scenario, out=args.out, gains_dir=args.gains_dir, seed=args.seed,
                            config_file=args.config, overrides=args.set)
+        args.controller = controller_for(args.controller, args.gains, controllers.names())
         ctrl = controllers.make(args.controller, arm)
         params = load_gains(args.gains, ctrl, arm) if args.gains else cfglib.default_gains(cfg, ctrl, arm.nj, arm)
     except (cfglib.ConfigError, GainsError, FileNotFoundError, ValueError) as exc:

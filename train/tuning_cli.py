@@ -142,7 +142,7 @@ def write_result(out, tag: str, controller: str, label: str, arm, cfg, settings,
             save_gains(refused_path, ctrl, jax.tree_util.tree_map(np.asarray, g.sets[pick]), arm.joint_names,
                        objective={"name": label, "refused_by_guard": g.refused[pick], "label": pick},
                        meta={**meta, "refused_pick": True})
-            print(f"wrote {refused_path} (the refused {pick}, to inspect: python -m train.simulate --gains FILE)")
+            print(f"wrote {refused_path} (the refused {pick}, to inspect: python -m train.simulate --gains {refused_path})")
         except GainsError as exc:  # the result above is written; this file is only a look inside
             print(f"not writing the refused {pick}: {exc}")
     return {"path": str(path), "J_default": r.J_stage_start, "J_tuned": r.J_stage_kept, "params": r.params,
