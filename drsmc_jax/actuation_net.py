@@ -20,7 +20,7 @@ import numpy as np
 from flax import traverse_util
 
 from drsmc_jax.actuator import Actuator
-from drsmc_jax.io_util import save_npz_atomic
+from drsmc_jax.io_util import load_npz, save_npz_atomic
 
 HISTORY = 10
 HIDDEN = (16, 16, 16, 16)
@@ -101,7 +101,7 @@ def load(path, n_joints: int | None = None) -> ActuationNet:
     if not p.is_file():
         raise FileNotFoundError(f"actuation network file not found: '{p}'")
     try:
-        z = np.load(p, allow_pickle=False)
+        z = load_npz(p)
         flat = {tuple(k[2:].split("/")): jnp.asarray(z[k]) for k in z.files if k.startswith("p/")}
         norm = Norm(*(jnp.asarray(z[k]) for k in ("x_mean", "x_std", "y_mean", "y_std")))
         net = ActuationNet(traverse_util.unflatten_dict(flat), norm, int(z["history"]), float(z["rate_hz"]),

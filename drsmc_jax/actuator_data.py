@@ -26,6 +26,7 @@ import numpy as np
 import optax
 
 from drsmc_jax import actuation_net as an
+from drsmc_jax.io_util import load_npz
 
 UNITS = {"tau_cmd": "Nm", "qvel": "rad/s", "q": "rad", "tau": "Nm", "rate_hz": "Hz"}
 REQUIRED = ("tau_cmd", "qvel", "tau")
@@ -90,7 +91,7 @@ def read_log(path, *, rate_hz: float | None = None, expect_rate: float | None = 
         names = tuple(f"joint{j}" for j in range(1, nj + 1))
     else:
         try:
-            z = np.load(p, allow_pickle=False)
+            z = load_npz(p)
         except (ValueError, OSError) as exc:
             raise LogError(f"'{p}' is not an NPZ or CSV log: {exc}") from exc
         missing = [k for k in REQUIRED if k not in z.files]

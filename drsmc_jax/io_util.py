@@ -120,6 +120,15 @@ def save_npz_atomic(path, **arrays) -> pathlib.Path:
     return _write_atomic(path, ".tmp.npz", lambda tmp: np.savez(tmp, **arrays))
 
 
+def load_npz(path):
+    """np.load of an .npz archive, without pickles. A file that is no zip archive gets that
+    reason, not numpy's pickle fallback ("contains pickled (object) data")."""
+    import zipfile
+    if not zipfile.is_zipfile(path):
+        raise ValueError("not an .npz (zip) archive")
+    return np.load(path, allow_pickle=False)
+
+
 def write_text_atomic(path, text: str) -> pathlib.Path:
     def write(tmp):
         with open(tmp, "w") as f:

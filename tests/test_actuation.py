@@ -153,6 +153,17 @@ def test_bad_logs_are_refused(tmp_path, capsys):
         actuator_data.read_log(tmp_path / "x.npz", rate_hz=1000.0)
 
 
+def test_a_file_that_is_no_npz_archive_is_named_so(tmp_path):
+    # numpy's own message for these is about pickles, which says nothing to the user
+    (tmp_path / "junk.npz").write_text("not an archive")
+    np.save(tmp_path / "plain.npy", np.zeros(3))
+    for f in ("junk.npz", "plain.npy"):
+        with pytest.raises(ValueError, match=r"is not an actuation network file: not an \.npz \(zip\) archive"):
+            an.load(tmp_path / f)
+        with pytest.raises(actuator_data.LogError, match=r"is not an NPZ or CSV log: not an \.npz \(zip\) archive"):
+            actuator_data.read_log(tmp_path / f)
+
+
 def test_train_cli_leaves_its_defaults_to_the_library():
     """train.train_actuator passes only what the user set; its help quotes the library's values."""
     import inspect
