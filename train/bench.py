@@ -2,7 +2,7 @@
 
     python -m train.bench [--batches 64,256,1024,4096] [--horizon 1000] [--controller pid|all]
     python -m train.bench --ga --skip-loop --controller drsmc [--config configs/paper.toml]
-    python -m train.bench --grad --skip-loop --controller drsmc --batches 1600 --horizon 2000 \
+    python -m train.bench --grad --skip-loop --controller drsmc --batches 1600 --horizon 2000 \\
         [--config configs/paper.toml]
     python -m train.bench --unroll 1,4 --batches 400,1600   # lax.scan unroll side by side
 

@@ -1,6 +1,6 @@
 """Parameter sweeps: run a tuning stage over a grid or list of config overrides.
 
-    python -m train.sweep --stage controller --controller drsmc \
+    python -m train.sweep --stage controller --controller drsmc \\
         --grid tune.seed=0,1,2 --grid tune.law_weights.l3=500,2000
     python -m train.sweep --stage eso --point "tune.seed=0" --point "tune.seed=1 tune.population=64"
 
