@@ -1,4 +1,4 @@
-"""SMC on the twin / net-in-loop over c1, k, phi (others default)."""
+"""SMC on the twin only, stiffer: c1, k up to 200, phi up to 0.5 (others default)."""
 import itertools, sys, numpy as np, jax.numpy as jnp
 import drsmc_jax  # noqa
 from drsmc_jax import config as cfglib, controllers, robust
