@@ -81,14 +81,17 @@ _EXPECT = {"number": "a number", "array": "a list", "string": "a string", "objec
 
 
 def _schema_problems(errors) -> list[str]:
-    out = []
+    out, required_listed = [], set()
     for err in sorted(errors, key=lambda e: [str(x) for x in e.absolute_path]):
         where = list(err.absolute_path)
         field = _field(where)
         prefix = field + "." if where else ""
         v, vv = err.validator, err.validator_value
         if v == "required":
-            out += [f"missing field '{prefix}{k}'" for k in vv if k not in err.instance]
+            # one error per missing field, each listed here from the instance: once per object
+            if field not in required_listed:
+                required_listed.add(field)
+                out += [f"missing field '{prefix}{k}'" for k in vv if k not in err.instance]
             continue
         if v == "additionalProperties" and vv is False:
             known = set(err.schema.get("properties", {}))
@@ -119,7 +122,7 @@ def _schema_problems(errors) -> list[str]:
             out.append(f"field '{field}': {err.message}")
             continue
         out.append(f"field '{field}': got {_got(err.instance)}, expected {exp}")
-    return list(dict.fromkeys(out))  # the schema's branches report one missing field once each
+    return out
 
 
 def _run_dtype(dtype=None):
@@ -237,13 +240,28 @@ def save_gains(path, ctrl: base.Controller, params, joint_names, *, objective=No
     return io_util.write_json_atomic(path, doc)
 
 
+def _read_doc(p: pathlib.Path):
+    """The parsed JSON of a gains file, or GainsError saying why not."""
+    if not p.is_file():
+        raise GainsError(f"gains file not found: '{p}'")
+    try:
+        # NaN / Infinity parse (older files wrote them in "objective"); in params they are
+        # refused by check_gains_doc with the field named. Duplicate keys are refused here.
+        return json.loads(p.read_text(), object_pairs_hook=io_util.no_duplicate_keys)
+    except UnicodeDecodeError as exc:
+        raise GainsError(f"gains file '{p}' is not valid JSON: not UTF-8 text ({exc})") from exc
+    except ValueError as exc:
+        raise GainsError(f"gains file '{p}' is not valid JSON: {exc}") from exc
+
+
 def file_controller(path) -> str | None:
     """The controller a gains file names, or None where it cannot be read (load_gains then
     says why): lets a CLI take the controller from the file when none is given."""
     try:
-        c = json.loads(pathlib.Path(path).read_text()).get("controller")
-    except (OSError, ValueError, AttributeError):
+        doc = _read_doc(pathlib.Path(path))
+    except (GainsError, OSError):
         return None
+    c = doc.get("controller") if isinstance(doc, dict) else None
     return c if isinstance(c, str) else None
 
 
@@ -254,16 +272,7 @@ def load_gains(path, ctrl: base.Controller, nj, *, joint_names=None, dtype=None)
     joint_names= to check the names). dtype: of the returned params (default: JAX's).
     """
     p = pathlib.Path(path)
-    if not p.is_file():
-        raise GainsError(f"gains file not found: '{p}'")
-    try:
-        # NaN / Infinity parse (older files wrote them in "objective"); in params they are
-        # refused below with the field named. Duplicate keys are refused here.
-        doc = json.loads(p.read_text(), object_pairs_hook=io_util.no_duplicate_keys)
-    except UnicodeDecodeError as exc:
-        raise GainsError(f"gains file '{p}' is not valid JSON: not UTF-8 text ({exc})") from exc
-    except ValueError as exc:
-        raise GainsError(f"gains file '{p}' is not valid JSON: {exc}") from exc
+    doc = _read_doc(p)
     try:
         return check_gains_doc(doc, ctrl, nj, joint_names=joint_names, dtype=dtype)
     except GainsError as exc:

@@ -20,6 +20,7 @@ import re
 import socket
 import tempfile
 import time
+import zipfile
 from typing import Any, Callable
 
 import numpy as np
@@ -123,7 +124,6 @@ def save_npz_atomic(path, **arrays) -> pathlib.Path:
 def load_npz(path):
     """np.load of an .npz archive, without pickles. A file that is no zip archive gets that
     reason, not numpy's pickle fallback ("contains pickled (object) data")."""
-    import zipfile
     if not zipfile.is_zipfile(path):
         raise ValueError("not an .npz (zip) archive")
     return np.load(path, allow_pickle=False)

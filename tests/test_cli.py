@@ -103,15 +103,3 @@ def test_simulate_takes_the_controller_from_the_gains_file(tmp_path):
         f.write_text(text)
         assert simulate.controller_for(None, str(f), names) == "pid"  # then load_gains says what is wrong
     assert simulate.controller_for(None, str(tmp_path / "missing.json"), names) == "pid"
-
-
-def test_a_missing_field_is_reported_once(tmp_path):
-    from drsmc_jax.gains import GainsError, check_gains_doc
-    from drsmc_jax import controllers
-    arm = cfglib.arm_from_config(cfglib.load_config())
-    with pytest.raises(GainsError) as exc:
-        check_gains_doc({"controller": "pid", "gains": {}}, controllers.make("pid", arm), arm)
-    msg = str(exc.value)
-    for field in ("schema", "joints", "params"):
-        assert msg.count(f"missing field '{field}'") == 1, msg
-    assert "unknown field 'gains'" in msg

@@ -118,3 +118,13 @@ def test_flat_refuses_a_wrong_tree(made):
         gains.nested(c._replace(name="pid+g"), p)
     with pytest.raises(GainsError, match="'td.r0' is already a value"):
         gains.from_dotted({"td.r0": 1.0, "td.r0.x": 2.0})
+
+
+def test_a_missing_field_is_reported_once(arm, pid):
+    # jsonschema gives one "required" error per missing field; each must not list them all again
+    with pytest.raises(GainsError) as exc:
+        gains.check_gains_doc({"controller": "pid", "gains": {}}, pid, arm)
+    msg = str(exc.value)
+    for field in ("schema", "joints", "params"):
+        assert msg.count(f"missing field '{field}'") == 1, msg
+    assert "unknown field 'gains'" in msg
