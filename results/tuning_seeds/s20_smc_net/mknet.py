@@ -1,4 +1,4 @@
-import pathlib, sys
+import pathlib
 from train import reproduce
 args = reproduce.parse(["--out", "/tmp/net/out", "--no-progress"])
 cfg, arm, settings, sharding = reproduce.tuning_cli.setup(args)
