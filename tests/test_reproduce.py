@@ -1,5 +1,6 @@
 """train.reproduce end to end on short horizons (tuning itself is tested in test_tuning):
 the folder it writes, and that its tables are the numbers its own rollouts give."""
+import argparse
 import csv
 import json
 
@@ -83,6 +84,13 @@ def test_reproduce_writes_the_folder_and_its_report_comes_from_the_run(tmp_path,
     with_notes = (tmp_path / "report.md").read_text()
     assert with_notes.startswith(rep.rstrip("\n"))
     assert "## Notes on unsupported claims (written after the run)\n\nThe twin's M_a ordering flips" in with_notes
+    # a run continued with --resume says its wall time is only this invocation's
+    assert "Wall time: tuning" in rep
+    js_r = json.loads(text)
+    js_r["meta"]["resumed"] = True
+    (tmp_path / "metrics.json").write_text(json.dumps(js_r))
+    report.main([str(tmp_path)])
+    assert "Wall time of this invocation, which resumed an earlier one" in (tmp_path / "report.md").read_text()
 
 
 def test_reproduce_refuses_missing_gains_and_bad_lists(tmp_path, capsys):
@@ -94,3 +102,14 @@ def test_reproduce_refuses_missing_gains_and_bad_lists(tmp_path, capsys):
     assert "comma lists of numbers" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="no metrics.json"):
         report.main([str(tmp_path / "nothing")])
+
+
+def test_a_resumed_run_keeps_its_network_without_the_log(tmp_path, monkeypatch):
+    # a resumed copy of a run may come without the twin's excitation log (tools/device_reproduce.sh)
+    net = tmp_path / "actuator" / "net.npz"
+    net.parent.mkdir()
+    net.write_bytes(b"trained")
+    monkeypatch.setattr(reproduce.excitation, "collect", lambda *a, **k: pytest.fail("collected the log again"))
+    monkeypatch.setattr(reproduce.train_actuator, "fit", lambda *a, **k: pytest.fail("trained the network again"))
+    assert reproduce.actuation_net(argparse.Namespace(resume=True, actuator_runs=1), {}, tmp_path) == net
+    assert net.read_bytes() == b"trained"

@@ -313,7 +313,10 @@ def render(res, notes: str | None = None) -> str:
          f"{meta.get('tuning_seeds')}, {meta.get('noise_seeds')} sensor-noise seeds per robustness case.",
          f"Budget: population {b.get('population')}, {b.get('generations')} generations per stage, "
          f"{b.get('scenarios_per_candidate')} scenarios per candidate, {b.get('horizon_s')} s rollouts "
-         f"(paper: 400 x 400). Wall time: tuning {t.get('tuning_s', 0):.0f} s, evaluation "
+         f"(paper: 400 x 400). Wall time"
+         + (" of this invocation, which resumed an earlier one (what that one finished is not in it)"
+            if meta.get("resumed") else "")
+         + f": tuning {t.get('tuning_s', 0):.0f} s, evaluation "
          f"{t.get('evaluation_s', 0):.0f} s, actuation network + transfer "
          f"{t.get('actuation_net_s', 0) + t.get('actuation_s', 0):.0f} s.",
          "Every number below is read from `metrics.json` in this folder; the gains are in `gains/`"

@@ -382,15 +382,16 @@ def actuation_net(args, cfg, out: pathlib.Path) -> pathlib.Path:
     d = out / "actuator"
     log_path = d / "twin_log.npz"
     net = d / "net.npz"
+    if args.resume and net.is_file():
+        return net  # only training reads the log, so a resumed run needs none (a copy may leave it out)
     if not (args.resume and log_path.is_file()):
         t0 = time.perf_counter()
         log, q, div = excitation.collect(cfg, args.actuator_runs, common.EXCITE_RUN_S, common.EXCITE_SEED)
         actuator_data.save_log(log_path, log, q=q)
         print(f"collected {args.actuator_runs} runs x {common.EXCITE_RUN_S:g} s in {time.perf_counter() - t0:.1f}s "
               f"({int(div.sum())} runs diverged); wrote {log_path}", flush=True)
-    if not (args.resume and net.is_file()):
-        train_actuator.fit(actuator_data.read_log(log_path), str(log_path), net,
-                           plot=out / "fig3_actuation_network.png", progress=False)
+    train_actuator.fit(actuator_data.read_log(log_path), str(log_path), net,
+                       plot=out / "fig3_actuation_network.png", progress=False)
     return net
 
 
@@ -496,7 +497,8 @@ def main(argv=None):
                    "budget": {"population": settings.ga.population, "generations": settings.ga.generations,
                               "scenarios_per_candidate": settings.n_scenarios, "horizon_s": settings.horizon_s},
                    "gains": gain_paths["ideal"], "gains_twin": gain_paths[twin_label],
-                   "twin_gains_tuned_with": twin_label, "timings": timings, "device": f"{dev.platform}:{dev.device_kind}",
+                   "twin_gains_tuned_with": twin_label, "timings": timings,
+                   "resumed": bool(args.resume), "device": f"{dev.platform}:{dev.device_kind}",
                    "jax": jax.__version__, "drsmc_jax": drsmc_jax.__version__, "host": platform.node(),
                    "plant_backend": arm.backend,
                    "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
