@@ -6,6 +6,18 @@ import jax
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "standard")
 
+import os  # noqa: E402
+import tempfile  # noqa: E402
+
+from drsmc_jax import compile_cache  # noqa: E402
+
+# One compilation cache for the run, shared by the pytest-xdist workers: the files build the
+# same rollouts under their own closures, and a worker reads back what another compiled
+# (DRSMC_COMPILE_CACHE=off: none; a folder: that one).
+if os.environ.get(compile_cache.ENV, "").strip().lower() not in compile_cache.OFF:
+    compile_cache.enable(os.environ.get(compile_cache.ENV, "").strip()
+                         or os.path.join(tempfile.gettempdir(), f"drsmc-jax-tests-xla-{os.getuid()}"))
+
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 

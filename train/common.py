@@ -64,3 +64,11 @@ def tuning_parser(description: str, controllers_allowed, prog: str | None = None
 def fail(msg: str) -> None:
     print(f"error: {msg}", file=sys.stderr)
     raise SystemExit(2)
+
+
+def entry(main) -> None:
+    """Run a command's main() with JAX's persistent compilation cache on (drsmc_jax.compile_cache):
+    every `python -m train.X` but the benchmarks, which time compiles, starts here."""
+    from drsmc_jax import compile_cache
+    compile_cache.enable()
+    main()

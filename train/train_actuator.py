@@ -93,4 +93,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    common.entry(main)

@@ -33,4 +33,4 @@ def main(argv=None, stop_after=None):
 
 
 if __name__ == "__main__":
-    main()
+    common.entry(main)

@@ -75,20 +75,25 @@ def _scorers(draw, score, feasible, base, space: ga.Space, settings: TuneSetting
     draw_train = jax.jit(lambda key: draw(key, settings.n_scenarios))
     draw_val = jax.jit(lambda key: draw(key, settings.n_val_scenarios))
 
-    train = train_score or score  # the GA's fitness; the validation draws always take `score`
+    # the GA's fitness, (params, draws, base) -> (P, nj); the validation draws always take `score`
+    train = train_score or (lambda params, d, b: score(params, d))
 
-    def masked(params, d):
-        J = train(params, d)
+    def masked(genes, db):
+        # base is an argument, not a constant: each stage, restart and seed then compiles the
+        # same program, which the compilation cache reads back (drsmc_jax/compile_cache.py)
+        d, b = db
+        params = assemble(b, space, space.decode(genes))
+        J = train(params, d, b)
         ok = feasible(params)
         return J if ok is None else jnp.where(ok, J, jnp.inf)
 
-    score_genes = distribute(chunked(lambda genes, d: masked(assemble(base, space, space.decode(genes)), d),
-                                     settings.eval_chunk), sharding)
+    score_genes = distribute(chunked(masked, settings.eval_chunk), sharding)
     score_params = jax.jit(score)
     val_key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), 10 ** 6)
+    base_arrays = jax.tree_util.tree_map(jnp.asarray, base)
 
     def fitness(genes, key):
-        return score_genes(genes, draw_train(key))
+        return score_genes(genes, (draw_train(key), base_arrays))
 
     def evaluate(params, key=val_key):
         # fixed-size batches: selection, the progress bar and the guard score 1, 2, 3 or 25
@@ -260,12 +265,10 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     def score(params, sc):
         return per_draw(params, sc).mean(1)
 
-    base1 = jax.tree_util.tree_map(lambda v: jnp.asarray(v)[None], base)
-
-    def relative(params, sc):
+    def relative(params, sc, b):
         # departure from Eq. 26 (tune.law_train_score = "relative"): each draw's J_e over the start's
         # on the same draw, so no single hard draw carries the mean (results/tuning_seeds/notes.md)
-        r = per_draw(params, sc) / per_draw(base1, sc)
+        r = per_draw(params, sc) / per_draw(jax.tree_util.tree_map(lambda v: v[None], b), sc)
         return jnp.where(jnp.isnan(r), jnp.inf, r).mean(1)
 
     # The observer floor guards tuning on the ideal plant, where J_e's effort term would trade the

@@ -1,0 +1,52 @@
+"""JAX's persistent compilation cache for the project's commands.
+
+A tuning pipeline rebuilds its scorers for every stage, restart and seed, and most of what
+they compile is the same program again (the validation and guard rollouts, the excitation,
+the next seed's stages). Keyed by the compiled program itself (JAX's cache: HLO, compile
+options, device, jax version), a repeat is read back instead of compiled: a second tiny
+DRSMC pipeline in one process took 61-68 s instead of 163 s on the 2-core CPU, 17 of its 19
+compiles read back (2026-12-20, results in BENCHMARKS.md). Commands enable it at start
+(train.common.entry); benchmarks, which time compiles, do not.
+
+DRSMC_COMPILE_CACHE: a folder for the cache, or "off"; default ~/.cache/drsmc-jax/xla
+($XDG_CACHE_HOME respected). JAX_COMPILATION_CACHE_DIR, if set, wins.
+"""
+from __future__ import annotations
+
+import importlib.util
+import os
+import pathlib
+
+ENV = "DRSMC_COMPILE_CACHE"
+MAX_BYTES = 2 * 1024 ** 3  # least recently used entries go beyond this (needs filelock)
+OFF = ("off", "0", "none", "false")
+
+
+def default_dir() -> pathlib.Path:
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return pathlib.Path(root) / "drsmc-jax" / "xla"
+
+
+def enable(path: str | os.PathLike | None = None) -> str | None:
+    """Point JAX's persistent compilation cache at `path` (default: DRSMC_COMPILE_CACHE, else
+    default_dir()) unless a folder is already set or the variable says off. Call before the
+    first compile: JAX reads the setting once. Returns the folder in use, or None."""
+    import jax
+    current = jax.config.jax_compilation_cache_dir
+    if current:
+        return current
+    choice = os.environ.get(ENV, "").strip()
+    if path is None and choice.lower() in OFF:
+        return None
+    folder = pathlib.Path(path or choice or default_dir()).expanduser()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        if not os.access(folder, os.W_OK):
+            raise PermissionError(f"{folder} is not writable")
+    except OSError as exc:  # a read-only home: compile as before, say why once
+        print(f"note: no compilation cache ({exc}); set {ENV} to a writable folder or 'off'")
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    if importlib.util.find_spec("filelock") is not None:  # JAX's size limit locks the folder with it
+        jax.config.update("jax_compilation_cache_max_size", MAX_BYTES)
+    return str(folder)

@@ -1,0 +1,53 @@
+"""drsmc_jax.compile_cache: which folder the commands' compilation cache uses, and when none."""
+import jax
+import pytest
+
+from drsmc_jax import compile_cache
+from train import common
+
+
+@pytest.fixture
+def no_cache_dir():
+    # the suite's own cache (conftest) is read once at the first compile; the setting is put back
+    saved = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", None)
+    yield
+    jax.config.update("jax_compilation_cache_dir", saved)
+
+
+def test_a_folder_already_set_wins(monkeypatch, tmp_path):
+    monkeypatch.setenv(compile_cache.ENV, str(tmp_path / "other"))
+    saved = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path / "set"))
+    try:
+        assert compile_cache.enable() == str(tmp_path / "set")
+        assert not (tmp_path / "other").exists()
+    finally:
+        jax.config.update("jax_compilation_cache_dir", saved)
+
+
+def test_the_variable_picks_the_folder_or_turns_it_off(monkeypatch, tmp_path, no_cache_dir):
+    monkeypatch.setenv(compile_cache.ENV, "off")
+    assert compile_cache.enable() is None and jax.config.jax_compilation_cache_dir is None
+    monkeypatch.setenv(compile_cache.ENV, str(tmp_path / "xla"))
+    assert compile_cache.enable() == str(tmp_path / "xla")
+    assert (tmp_path / "xla").is_dir() and jax.config.jax_compilation_cache_dir == str(tmp_path / "xla")
+
+
+def test_default_folder_follows_xdg(monkeypatch, tmp_path):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert compile_cache.default_dir() == tmp_path / "drsmc-jax" / "xla"
+
+
+def test_an_unusable_folder_means_no_cache_and_a_note(monkeypatch, tmp_path, no_cache_dir, capsys):
+    (tmp_path / "file").write_text("not a folder")
+    monkeypatch.setenv(compile_cache.ENV, str(tmp_path / "file" / "xla"))
+    assert compile_cache.enable() is None and jax.config.jax_compilation_cache_dir is None
+    assert "no compilation cache" in capsys.readouterr().out
+
+
+def test_commands_enable_it_before_main(monkeypatch, tmp_path, no_cache_dir):
+    monkeypatch.setenv(compile_cache.ENV, str(tmp_path / "xla"))
+    seen = []
+    common.entry(lambda: seen.append(jax.config.jax_compilation_cache_dir))
+    assert seen == [str(tmp_path / "xla")]
