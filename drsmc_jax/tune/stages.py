@@ -29,22 +29,24 @@ from drsmc_jax.tune.space import _feasible, assemble, space_for
 
 
 def chunked(score_fn, chunk: int):
-    """score_fn(genes (n, nj, d), data) -> (n, nj), applied in lax.map over chunks of
-    `chunk` candidates (0: all at once), which bounds memory for big populations."""
-    def run(genes, data):
-        n = genes.shape[0]
+    """score_fn(cands, data) -> (n, nj), cands an array or a pytree of arrays with n candidates
+    on the leading axis, applied in lax.map over chunks of `chunk` candidates (0: all at once),
+    which bounds memory for big populations."""
+    def run(cands, data):
+        n = jax.tree_util.tree_leaves(cands)[0].shape[0]
         c = n if chunk <= 0 else min(chunk, n)
         if n % c:
             raise ValueError(f"{n} candidates per device do not split into chunks of {c} (tune.eval_chunk)")
         if chunk <= 0:
-            return score_fn(genes, data)
-        out = jax.lax.map(lambda g: score_fn(g, data), genes.reshape((n // c, c) + genes.shape[1:]))
+            return score_fn(cands, data)
+        split = jax.tree_util.tree_map(lambda v: v.reshape((n // c, c) + v.shape[1:]), cands)
+        out = jax.lax.map(lambda g: score_fn(g, data), split)
         return out.reshape((n,) + out.shape[2:])
     return run
 
 
 def distribute(score_fn, sharding):
-    """Run score_fn(genes, data) on each device's slice of the population (shard_map);
+    """Run score_fn(cands, data) on each device's slice of the population (shard_map);
     data is replicated. Without a sharding, plain jit."""
     if sharding is None:
         return jax.jit(score_fn)
@@ -78,22 +80,25 @@ def _scorers(draw, score, feasible, base, space: ga.Space, settings: TuneSetting
     # the GA's fitness, (params, draws, base) -> (P, nj); the validation draws always take `score`
     train = train_score or (lambda params, d, b: score(params, d))
 
-    def masked(genes, db):
-        # base is an argument, not a constant: each stage, restart and seed then compiles the
-        # same program, which the compilation cache reads back (drsmc_jax/compile_cache.py)
+    def masked(params, db):
         d, b = db
-        params = assemble(b, space, space.decode(genes))
         J = train(params, d, b)
         ok = feasible(params)
         return J if ok is None else jnp.where(ok, J, jnp.inf)
 
-    score_genes = distribute(chunked(masked, settings.eval_chunk), sharding)
+    # The genes are decoded in a small program of their own, and the base gains are an argument,
+    # not constants: the scoring program is then the same for every stage of a controller that
+    # tunes other fields (law, fine-tune), for every restart and every seed, and the compilation
+    # cache reads it back instead of compiling it again (drsmc_jax/compile_cache.py).
+    decode = jax.jit(lambda genes, b: assemble(b, space, space.decode(genes)),
+                     **({} if sharding is None else {"out_shardings": sharding}))
+    score_cands = distribute(chunked(masked, settings.eval_chunk), sharding)
     score_params = jax.jit(score)
     val_key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), 10 ** 6)
     base_arrays = jax.tree_util.tree_map(jnp.asarray, base)
 
     def fitness(genes, key):
-        return score_genes(genes, (draw_train(key), base_arrays))
+        return score_cands(decode(genes, base_arrays), (draw_train(key), base_arrays))
 
     def evaluate(params, key=val_key):
         # fixed-size batches: selection, the progress bar and the guard score 1, 2, 3 or 25
