@@ -27,18 +27,18 @@ def default_dir() -> pathlib.Path:
     return pathlib.Path(root) / "drsmc-jax" / "xla"
 
 
-def enable(path: str | os.PathLike | None = None) -> str | None:
-    """Point JAX's persistent compilation cache at `path` (default: DRSMC_COMPILE_CACHE, else
-    default_dir()) unless a folder is already set or the variable says off. Call before the
-    first compile: JAX reads the setting once. Returns the folder in use, or None."""
+def enable(default: str | os.PathLike | None = None) -> str | None:
+    """Point JAX's persistent compilation cache at the folder DRSMC_COMPILE_CACHE names, else at
+    `default` (else default_dir()), unless a folder is already set or the variable says off.
+    Call before the first compile: JAX reads the setting once. Returns the folder in use, or None."""
     import jax
     current = jax.config.jax_compilation_cache_dir
     if current:
         return current
     choice = os.environ.get(ENV, "").strip()
-    if path is None and choice.lower() in OFF:
+    if choice.lower() in OFF:
         return None
-    folder = pathlib.Path(path or choice or default_dir()).expanduser()
+    folder = pathlib.Path(choice or default or default_dir()).expanduser()
     try:
         folder.mkdir(parents=True, exist_ok=True)
         if not os.access(folder, os.W_OK):

@@ -14,9 +14,7 @@ from drsmc_jax import compile_cache  # noqa: E402
 # One compilation cache for the run, shared by the pytest-xdist workers: the files build the
 # same rollouts under their own closures, and a worker reads back what another compiled
 # (DRSMC_COMPILE_CACHE=off: none; a folder: that one).
-if os.environ.get(compile_cache.ENV, "").strip().lower() not in compile_cache.OFF:
-    compile_cache.enable(os.environ.get(compile_cache.ENV, "").strip()
-                         or os.path.join(tempfile.gettempdir(), f"drsmc-jax-tests-xla-{os.getuid()}"))
+compile_cache.enable(os.path.join(tempfile.gettempdir(), f"drsmc-jax-tests-xla-{os.getuid()}"))
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402

@@ -15,22 +15,24 @@ def no_cache_dir():
     jax.config.update("jax_compilation_cache_dir", saved)
 
 
-def test_a_folder_already_set_wins(monkeypatch, tmp_path):
+def test_a_folder_already_set_wins(monkeypatch, tmp_path, no_cache_dir):
     monkeypatch.setenv(compile_cache.ENV, str(tmp_path / "other"))
-    saved = jax.config.jax_compilation_cache_dir
     jax.config.update("jax_compilation_cache_dir", str(tmp_path / "set"))
-    try:
-        assert compile_cache.enable() == str(tmp_path / "set")
-        assert not (tmp_path / "other").exists()
-    finally:
-        jax.config.update("jax_compilation_cache_dir", saved)
+    assert compile_cache.enable(tmp_path / "default") == str(tmp_path / "set")
+    assert not (tmp_path / "other").exists() and not (tmp_path / "default").exists()
+
+
+def test_the_default_folder_is_taken_when_the_variable_names_none(monkeypatch, tmp_path, no_cache_dir):
+    monkeypatch.delenv(compile_cache.ENV, raising=False)
+    assert compile_cache.enable(tmp_path / "default") == str(tmp_path / "default")
+    assert (tmp_path / "default").is_dir()
 
 
 def test_the_variable_picks_the_folder_or_turns_it_off(monkeypatch, tmp_path, no_cache_dir):
     monkeypatch.setenv(compile_cache.ENV, "off")
-    assert compile_cache.enable() is None and jax.config.jax_compilation_cache_dir is None
+    assert compile_cache.enable(tmp_path / "default") is None and jax.config.jax_compilation_cache_dir is None
     monkeypatch.setenv(compile_cache.ENV, str(tmp_path / "xla"))
-    assert compile_cache.enable() == str(tmp_path / "xla")
+    assert compile_cache.enable(tmp_path / "default") == str(tmp_path / "xla")
     assert (tmp_path / "xla").is_dir() and jax.config.jax_compilation_cache_dir == str(tmp_path / "xla")
 
 
