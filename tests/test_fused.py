@@ -182,6 +182,27 @@ def test_eso_stage_scores_the_same_with_the_fused_loop(arm):
     np.testing.assert_allclose(out["fused"][fin], out["scan"][fin], rtol=1e-10)
 
 
+def test_named_checks_on_the_fused_loop_equal_the_scans(arm):
+    """The guard's named scenarios on the fused loop: all of them in one rollout to the longest
+    horizon, each scored on its own first steps, equal to the scan's, which runs each at its own."""
+    from drsmc_jax.tune.api import NamedChecks
+    over = ['tune.guard_scenarios=["square", "sine", "disturbance"]', "scenario.square.horizon_s=0.5",
+            "scenario.sine.horizon_s=0.5", "scenario.disturbance.horizon_s=1.0", "tune.guard_noise_seeds=2"]
+    a = resolve_backend(arm, "fused")
+    rows = {}
+    for lp in ("scan", "fused"):
+        cfg = cfglib.load_config(overrides=over + [f"tune.loop={lp}"])
+        checks = NamedChecks(a, cfg, tune.settings_from_config(cfg), "pid")
+        assert [T for T in checks._T] == [500, 500, 1000]
+        assert [idx for _, idx in checks._groups] == ([(0, 1, 2)] if lp == "fused" else [(0, 1), (2,)])
+        p = cfglib.default_gains(cfg, controllers.make("pid", a), a.nj, a)
+        sets = jax.tree_util.tree_map(lambda v: jnp.stack([v, 0.8 * v, 1.2 * v]), p)  # 3 sets: one padded batch
+        rows[lp] = checks(sets)
+    assert rows["scan"].shape == (3, 2 + 5 + 2, a.nj) and np.all(np.isfinite(rows["scan"]))
+    assert not np.allclose(rows["scan"][0], rows["scan"][1], rtol=1e-3)  # the sets differ
+    np.testing.assert_allclose(rows["fused"], rows["scan"], rtol=1e-8)
+
+
 def test_loop_choice_and_refusals(arm):
     mjx_arm = resolve_backend(arm, "mjx")
     fused_arm = resolve_backend(arm, "fused")

@@ -15,6 +15,7 @@ import numpy as np
 
 from drsmc_jax import controllers, objectives
 from drsmc_jax.controllers import base as cbase
+from drsmc_jax.loop import ALL_FIELDS, Trace
 from drsmc_jax.metrics import chattering as torque_chattering
 from drsmc_jax.tune.gradient import refine
 from drsmc_jax.tune.search import GAResult, flatten, run_search
@@ -63,6 +64,10 @@ def closed_loop_evaluate(arm, cfg: dict, settings: TuneSettings, stage: Stage, c
     return law_stage(arm, cfg, controller, settings, stage.base, actuator=actuator, sharding=sharding).evaluate
 
 
+GUARD_BATCH = 8  # sets per call of the named checks (a fixed count, so one compiled rollout)
+TRACE_FIELDS = ("q", "dq", "q_meas", "q_ref", "q_law", "dq_law", "tau")  # what J_e and the metrics read
+
+
 class NamedChecks:
     """What the guard also scores (each row's mean no worse, each joint within tune.guard_rise_max):
     each named scenario's J_e and, for one with a disturbance, Table 2's M_p, M_p-p and M_a (in
@@ -73,63 +78,97 @@ class NamedChecks:
     it is J3, the last 0.1 s), and a set with a lower J_e there raised joint 3's M_p 25 %. Several
     seeds because M_p, a peak, moves with the noise: a set kept on seed 0 alone passed the rows on
     3 of seeds 0-7.
+    Every set x noise seed x scenario of one horizon runs in one batched rollout (GUARD_BATCH
+    sets a call), where one call per set batch, seed and scenario cost a paper-budget guard
+    about 80 small rollouts on a GPU. On the fused loop (a GPU) every scenario runs to the
+    longest one's horizon, so one kernel serves them all (a compile of about 25 s saved), and
+    each is scored on its own first steps: the loop is causal, so those steps are the rollout
+    of its own length (the same numbers); a set that diverges anywhere in the longest horizon
+    then scores inf on every scenario. On the CPU, where a call costs its steps, the shorter
+    ones keep their own horizon.
     `rows`: (scenario, metric) per row; `guarded`: (rows,) bool, the rows the guard holds; called
     with params of (P, nj) leaves -> (P, rows, nj), inf where any seed diverged."""
 
     def __init__(self, arm, cfg: dict, settings: TuneSettings, controller: str, actuator=None):
-        from drsmc_jax import evaluate
+        from drsmc_jax import evaluate, fused
         from drsmc_jax.config import scenario_spec, sensor_from_config
         from drsmc_jax.loop import make_rollout
         ctrl = controllers.make(controller, arm)
         self._arm, self._w, self._evaluate = arm, settings.law_w, evaluate
         self._cfg, self._names = cfg, settings.guard_scenarios
-        self._runs, rows, by_horizon = [], [], {}
-        for name in settings.guard_scenarios:
-            spec = scenario_spec(cfg, name)
-            T = spec.horizon(arm.dt)
-            if T not in by_horizon:  # scenarios of one horizon share one compiled rollout
-                run = make_rollout(arm, ctrl, T, sensor=sensor_from_config(cfg), actuator=actuator,
-                                   unroll=settings.unroll)
-                by_horizon[T] = jax.jit(jax.vmap(run, in_axes=(0, None)))
-            metrics = TABLE2 if spec.has_disturbance else ()
-            self._runs.append((by_horizon[T], spec, metrics))
+        self._specs = [scenario_spec(cfg, n) for n in self._names]
+        self._T = [spec.horizon(arm.dt) for spec in self._specs]
+        self._metrics = [TABLE2 if spec.has_disturbance else () for spec in self._specs]
+        rows = []
+        for name, metrics in zip(self._names, self._metrics):
             rows += [(name, "J_e")] + [(name, m) for m in metrics] + [(name, CHATTER)]
         self.rows = tuple(rows)
         # the chattering rows are always reported; the guard holds them only with tune.guard_chattering
         self.guarded = np.array([m != CHATTER or settings.guard_chattering for _, m in rows])
-        self._draws = [self._draw(k) for k in range(settings.guard_noise_seeds)]
+        sensor, use_fused = sensor_from_config(cfg), fused.chosen(settings.loop, arm, actuator)
+        # horizon -> the scenarios (indices) run to it: one group on the fused loop
+        groups = {}
+        for i, T in enumerate(self._T):
+            groups.setdefault(max(self._T) if use_fused else T, []).append(i)
+        self._groups = []
+        for T, idx in groups.items():
+            if use_fused:  # one kernel per call on a GPU
+                frun = fused.crossed(fused.make_batched(arm, ctrl, T, sensor=sensor, record=TRACE_FIELDS,
+                                                        actuator=actuator))
+                run = jax.jit(lambda p, sc, frun=frun: _as_trace(frun(p, sc)))
+            else:
+                one = make_rollout(arm, ctrl, T, sensor=sensor, actuator=actuator, record=TRACE_FIELDS,
+                                   unroll=settings.unroll)
+                run = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0)), in_axes=(0, None)))
+            self._groups.append((run, tuple(idx)))
+        self._seeds = tuple(range(settings.guard_noise_seeds))
+        self._draws = self._draw(self._seeds)
 
-    def _draw(self, seed: int) -> list:
+    def _draw(self, seeds) -> list:
+        """Per group, every (seed, scenario) pair's arrays, seed-major, stacked on axis 0."""
         from drsmc_jax.config import scenario_from_config
-        return [scenario_from_config(self._cfg, n, self._arm, jax.random.PRNGKey(seed))[0] for n in self._names]
+        from drsmc_jax.loop import stack_scenarios
+        return [stack_scenarios([scenario_from_config(self._cfg, self._names[i], self._arm, jax.random.PRNGKey(k))[0]
+                                 for k in seeds for i in idx]) for _, idx in self._groups]
 
     def with_noise_seed(self, seed: int) -> "NamedChecks":
-        """The same checks (the same compiled rollouts) on sensor-noise seed `seed` alone."""
+        """The same checks on sensor-noise seed `seed` alone."""
         import copy
         out = copy.copy(self)
-        out._draws = [self._draw(seed)]
+        out._seeds, out._draws = (seed,), self._draw((seed,))
         return out
 
     def __call__(self, params) -> np.ndarray:
         # fixed-size batches (as stage.evaluate): the guard scores a few sets, then a different
         # number of mixes, and each new count would compile the full-horizon rollout again
-        P, batches = fixed_batches(params)
+        P, batches = fixed_batches(params, GUARD_BATCH)
         return np.concatenate([self._score(b) for b in batches])[:P]
 
     def _score(self, params) -> np.ndarray:
-        return np.mean([self._score_draw(params, d) for d in self._draws], axis=0)
-
-    def _score_draw(self, params, draw) -> np.ndarray:
-        arm, rows = self._arm, []
-        for (f, spec, metrics), sc in zip(self._runs, draw):
-            tr = f(params, sc)
-            J, _ = objectives.law_objective(tr, arm.dt, self._w, np.asarray(arm.rated_torque))
-            m = self._evaluate.scenario_metrics(tr, spec, arm.dt, self._w.errors) if metrics else {}
-            vals = np.stack([np.asarray(J)] + [m[k] for k in metrics] + [np.asarray(torque_chattering(tr.tau))],
-                            1)  # (batch, rows, nj)
-            rows.append(np.where(np.asarray(tr.diverged)[:, None, None], np.inf, vals))
-        out = np.concatenate(rows, 1)
+        """(GUARD_BATCH, rows, nj): each row the mean over the noise seeds."""
+        arm, ns = self._arm, len(self._seeds)
+        per = {}  # scenario index -> (sets x seeds, its rows, nj)
+        for (run, idx), draws in zip(self._groups, self._draws):
+            tr = jax.device_get(run(params, draws))  # (sets, seeds x scenarios, T, nj) fields
+            P, nn = tr.diverged.shape[0], len(idx)
+            div = np.asarray(tr.diverged).reshape(P * ns, nn)
+            for g, i in enumerate(idx):
+                spec, T, metrics = self._specs[i], self._T[i], self._metrics[i]
+                part = Trace(**{f: None if getattr(tr, f) is None else np.asarray(getattr(tr, f)).reshape(
+                    (P * ns, nn) + getattr(tr, f).shape[2:])[:, g, :T] for f in ALL_FIELDS}, diverged=div[:, g])
+                J, _ = objectives.law_objective(part, arm.dt, self._w, np.asarray(arm.rated_torque))
+                m = self._evaluate.scenario_metrics(part, spec, arm.dt, self._w.errors) if metrics else {}
+                vals = np.stack([np.asarray(J)] + [m[k] for k in metrics]
+                                + [np.asarray(torque_chattering(part.tau))], 1)  # (sets x seeds, rows, nj)
+                per[i] = np.where(div[:, g, None, None], np.inf, vals)
+        out = np.concatenate([per[i] for i in range(len(self._names))], 1)
+        out = out.reshape((P, ns) + out.shape[1:]).mean(1)
         return np.where(np.isfinite(out), out, np.inf)
+
+
+def _as_trace(out: dict):
+    """The fused loop's recorded dict as a Trace."""
+    return Trace(**{f: out.get(f) for f in ALL_FIELDS}, diverged=out["diverged"])
 
 
 TABLE2 = ("M_p", "M_pp", "M_a")  # the metrics a guard scenario with a disturbance also holds
