@@ -114,6 +114,24 @@ def test_eso_stage_replay_equals_explicit_observer(cfg, arm):
     np.testing.assert_allclose(got, np.mean(Js, axis=0), rtol=1e-9)
 
 
+def test_eso_excitation_runs_in_chunks_of_the_training_draw(cfg, arm):
+    """The ESO stage excites n_scenarios rollouts a call (one compiled rollout for every draw):
+    a larger draw, in chunks with the last padded, is the excitation of the whole draw at once."""
+    from drsmc_jax.tune import stages
+    cfg = cfglib.load_config(overrides=TINY + ["tune.refine_scenarios=5"])
+    s = tune.settings_from_config(cfg)
+    st = tune.eso_stage(arm, cfg, "drsmc", s)
+    key = jax.random.PRNGKey(7)
+    d = st.sample(key)  # 5 scenarios in chunks of 2
+    sc = tune.sample_scenarios(key, 5, arm, cfglib.q0_from_config(cfg, arm), s.train, s.horizon_s)
+    run, p = stages._excitation(arm, cfg, int(round(s.horizon_s / arm.dt)), 1)
+    tr = jax.jit(run)(p, sc)
+    assert d["y"].shape == tr.q_meas.shape == (5, 500, arm.nj) and d["acc"].shape == d["u"].shape
+    for f, v in (("y", tr.q_meas), ("q", tr.q), ("dq", tr.dq), ("u", tr.tau), ("diverged", tr.diverged)):
+        np.testing.assert_allclose(np.asarray(d[f]), np.asarray(v), rtol=1e-12, atol=1e-12, err_msg=f)
+    assert np.ptp(np.asarray(d["u"])[:, -1], axis=0).max() > 0  # the scenarios differ
+
+
 def test_tune_eso_small_budget_beats_defaults_and_resumes(tmp_path, capsys):
     from train import tune_eso
     full = tune_eso.main(["--controller", "ladrc", "--out", str(tmp_path / "a"), "--no-progress"]

@@ -69,13 +69,16 @@ def fixed_batches(params, size: int = EVAL_BATCH):
     return P, [jax.tree_util.tree_map(lambda v: v[i:i + size], padded) for i in range(0, n, size)]
 
 
-def _scorers(draw, score, feasible, base, space: ga.Space, settings: TuneSettings, sharding, train_score=None):
+def _scorers(draw, score, feasible, base, space: ga.Space, settings: TuneSettings, sharding, train_score=None,
+             jit_draw: bool = True):
     """fitness(genes, key) on n_scenarios drawn from key (inf where `feasible` says no),
     and evaluate(params) on the fixed validation draw: the plain closed-loop score,
-    so a guard compares what the robot does. The draw runs in its own jit, apart from
-    the candidates, so sharding the population cannot change how it is computed."""
-    draw_train = jax.jit(lambda key: draw(key, settings.n_scenarios))
-    draw_val = jax.jit(lambda key: draw(key, settings.n_val_scenarios))
+    so a guard compares what the robot does. The draw runs in its own jit (or, with
+    jit_draw=False, jits its own parts), apart from the candidates, so sharding the
+    population cannot change how it is computed."""
+    wrap = jax.jit if jit_draw else (lambda f: f)
+    draw_train = wrap(lambda key: draw(key, settings.n_scenarios))
+    draw_val = wrap(lambda key: draw(key, settings.n_val_scenarios))
 
     # the GA's fitness, (params, draws, base) -> (P, nj); the validation draws always take `score`
     train = train_score or (lambda params, d, b: score(params, d))
@@ -156,8 +159,7 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     nom = make_nominal(arm)
     b0_model = 1.0 / jnp.diag(nom.mass_matrix(jnp.asarray(q0)))
 
-    def data(key, S):
-        sc = sample_scenarios(key, S, arm, q0, settings.train, settings.horizon_s)
+    def excited(sc):
         tr = excite(pid_p, sc)
         u = tr.tau
         if controller == "drsmc":  # ESO input D0^-1 (u - C0 dq - G0) (Remark 2)
@@ -168,6 +170,21 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
         else:
             acc = None
         return dict(y=tr.q_meas, q=tr.q, dq=tr.dq, u=u, acc=acc, diverged=tr.diverged)
+
+    # The excitation runs n_scenarios rollouts a call, so the training draw and the larger
+    # validation draw (in chunks, the last padded) share one compiled rollout: on a GPU each
+    # such program is a compile of about 20 s (BENCHMARKS.md).
+    S_run = settings.n_scenarios
+    sample = jax.jit(lambda key, S: sample_scenarios(key, S, arm, q0, settings.train, settings.horizon_s),
+                     static_argnums=1)
+    excite_chunk = jax.jit(excited)
+
+    def data(key, S):
+        sc = sample(key, S)
+        n = -(-S // S_run) * S_run
+        sc = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], n - S, 0)]), sc)
+        parts = [excite_chunk(jax.tree_util.tree_map(lambda x: x[i:i + S_run], sc)) for i in range(0, n, S_run)]
+        return jax.tree_util.tree_map(lambda *v: jnp.concatenate(v)[:S], *parts)
 
     def replay_parts(p, d):
         """(fixed, carry0, xs) of ESO params p ((nj,) leaves) on one excitation trace d."""
@@ -220,7 +237,7 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     def feasible(params):
         return _feasible(params, None, 0.0, settings.eso_floor(controller))  # no law: no boundary layer
 
-    fitness, evaluate = _scorers(data, score, feasible, base, space, settings, sharding)
+    fitness, evaluate = _scorers(data, score, feasible, base, space, settings, sharding, jit_draw=False)
 
     def loss(g, d):
         p = assemble(base, space, space.decode(g))
