@@ -51,7 +51,7 @@ def resolve_mode(mode: str) -> str:
 
 
 def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int | None = None,
-         num_warps: int | None = None):
+         num_warps: int | None = None, hw_math: bool | None = None):
     """`lax.scan` over a batch with `body`'s code rewritten per element (module doc).
 
     body(fixed, carry, x, k) -> (carry, y) is written for ONE rollout; here `fixed` and
@@ -60,7 +60,7 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
     read once (gains, scenario), `carry` is what the loop updates, `x` the step's input.
     The kernel runs one rollout per GPU thread, `block` per program (default: 32, one
     warp, below 16384 rollouts, so a small batch still spreads over the multiprocessors;
-    else 128 on 4 warps)."""
+    else 128 on 4 warps). `hw_math` (default HW_MATH) picks the kernel's sines below."""
     mode = resolve_mode(mode)
     kernel = mode in ("pallas", "interpret")
     B = jax.tree_util.tree_leaves(carry)[0].shape[0]
@@ -82,10 +82,11 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
     # the kernel contracts multiply-adds (the interpreter as a * b + c: the same numbers as
     # the XLA loop, through the same code path)
     fma = {"pallas": _fma_ptx, "interpret": lambda a, b, c: a * b + c}.get(mode)
+    own = _HW_MATH if mode == "pallas" and (HW_MATH if hw_math is None else hw_math) else {}
 
     def one_step(fixed_objs, c_vecs, x_vecs, k, batch_shape):
         kk = scalarize.pack([k], ())
-        with scalarize.contracting(fma):
+        with scalarize.contracting(fma), scalarize.intrinsics(own):
             outs = scalarize.evaluate(closed.jaxpr, closed.consts,
                                       fixed_objs + _objs(c_vecs, c_kinds) + _objs(x_vecs, x_kinds) + [kk])
         vecs = []
@@ -136,6 +137,27 @@ def _fma_ptx(a, b, c):
     return plgpu.elementwise_inline_asm(f"fma.rn.{ty} $0, $1, $2, $3;", args=[a, b, c],
                                         constraints=",".join([f"={reg}"] + [reg] * 3), pack=1,
                                         result_shape_dtypes=[jax.ShapeDtypeStruct(a.shape, a.dtype)])[0]
+
+
+def _ptx_unary(op):
+    """x -> PTX `op` (e.g. sin.approx.f32) on a float32 vector; None for other dtypes."""
+    def f(x, dtype):
+        if jnp.dtype(dtype) != jnp.float32:
+            return None
+        from jax.experimental.pallas import triton as plgpu
+        return plgpu.elementwise_inline_asm(f"{op} $0, $1;", args=[x], constraints="=f,f", pack=1,
+                                            result_shape_dtypes=[jax.ShapeDtypeStruct(x.shape, x.dtype)])[0]
+    return f
+
+
+# With HW_MATH, the kernel's float32 sines and cosines as the GPU's special-function unit
+# computes them (sin.approx / cos.approx: absolute error 2^-20.5 on [-pi, pi]) in place of
+# libdevice's routines, whose large-argument path keeps a local array and a loop in the step.
+# The loop's angles are bounded (q0 +- 2 pi, or the rollout is flagged diverged); float64 keeps
+# libdevice's. Off until timed on a GPU: the sm_90 build's step loop has 26 % fewer
+# instructions for DRSMC (6,777 against 9,208) but spills 23 % more (BENCHMARKS.md).
+HW_MATH = False
+_HW_MATH = {"sin": _ptx_unary("sin.approx.f32"), "cos": _ptx_unary("cos.approx.f32")}
 
 
 def _objs(vecs, kinds) -> list:
@@ -306,7 +328,8 @@ def _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds
 
 def make_batched(arm, controller, horizon: int, *, sensor, reducer: loop.Reducer | None = None,
                  record=(), actuator=None, q_bound: float = 2 * np.pi, dq_bound: float = 50.0,
-                 mode: str = "auto", block: int | None = None, num_warps: int | None = None):
+                 mode: str = "auto", block: int | None = None, num_warps: int | None = None,
+                 hw_math: bool | None = None):
     """`run(params, scenario)` for a batch: every leaf of params and scenario has the batch
     on axis 0 (rollout i runs params[i] on scenario[i]). With `reducer`, returns
     (reducer.finalize(acc), diverged) like `jax.vmap(loop.make_rollout(..., reducer=...))`;
@@ -349,7 +372,7 @@ def make_batched(arm, controller, horizon: int, *, sensor, reducer: loop.Reducer
 
         xs = (noise, tuple(x for x, u in zip(signals, used) if u))
         (inner, acc), ys = scan(body_used, (params, scen), (inner0, acc0), xs, horizon, mode=mode, block=block,
-                                num_warps=num_warps)
+                                num_warps=num_warps, hw_math=hw_math)
         if reducer is not None:
             return jax.vmap(reducer.finalize)(acc), inner[-1]
         out = {f: jnp.swapaxes(ys[f], 0, 1) for f in record}

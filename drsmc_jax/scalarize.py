@@ -43,9 +43,24 @@ _CALLS = {"pjit", "jit", "closed_call", "core_call", "remat", "checkpoint", "cus
 
 class _Contract:
     """Multiply-add contraction (see `contracting`): fma(a, b, c) or None, and the
-    products made so far, by id, to find `a * b` when it reaches an add."""
+    products made so far, by id, to find `a * b` when it reaches an add; and the
+    primitives given their own lowering (`intrinsics`)."""
     fma = None
     products: dict = {}
+    intrinsics: dict = {}
+
+
+@contextlib.contextmanager
+def intrinsics(fns: dict):
+    """Within this block, an elementwise primitive named in `fns` (e.g. "sin") on vectors
+    becomes fns[name](*vectors, dtype) where that returns one (None: the primitive as it is),
+    e.g. a target's hardware approximation in place of a library routine."""
+    old = _Contract.intrinsics
+    _Contract.intrinsics = dict(fns)
+    try:
+        yield
+    finally:
+        _Contract.intrinsics = old
 
 
 @contextlib.contextmanager
@@ -163,6 +178,10 @@ def _bind_elementwise(prim, avals_in, aval_out, elems, params):
         if is_const(e) or np.shape(e) != shape:
             e = jnp.broadcast_to(jnp.asarray(e, a.dtype), shape)
         args.append(e)
+    own = _Contract.intrinsics.get(name)
+    out = None if own is None else own(*args, aval_out.dtype)
+    if out is not None:
+        return out
     out = prim.bind(*args, **params)
     if name == "mul" and _Contract.fma is not None:
         _Contract.products[id(out)] = (out, args[0], args[1])

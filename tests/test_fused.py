@@ -274,6 +274,36 @@ def test_scalarize_contracts_multiply_adds(rng):
     assert not calls  # outside the block nothing contracts
 
 
+def test_scalarize_lowers_named_primitives_as_given(rng):
+    """Inside `intrinsics`, a named primitive on vectors takes the given lowering (the kernel's
+    hardware sines), unless that returns None; constants still fold; outside, nothing changes."""
+    calls = []
+
+    def my_sin(x, dtype):
+        calls.append(dtype)
+        return jnp.sin(x) + 1.0  # visibly not jax's sin
+
+    def f(x):
+        return jnp.sin(x[0]) * jnp.cos(x[1]) + jnp.sin(0.5)
+
+    B = 3
+    xs = rng.normal(size=(B, 2))
+    closed = jax.make_jaxpr(f)(xs[0])
+    args = [scalarize.split_batch(jnp.asarray(xs))]
+    with scalarize.intrinsics({"sin": my_sin}):
+        got = scalarize.vectors(scalarize.evaluate(closed.jaxpr, closed.consts, args)[0], (B,), xs.dtype)[0]
+    assert len(calls) == 1  # the vector's sine only: sin(0.5) folds at trace time
+    np.testing.assert_allclose(np.asarray(got), (np.sin(xs[:, 0]) + 1) * np.cos(xs[:, 1]) + np.sin(0.5), rtol=1e-14)
+    with scalarize.intrinsics({"sin": lambda x, dtype: None}):  # None: the primitive as it is
+        got = scalarize.vectors(scalarize.evaluate(closed.jaxpr, closed.consts, args)[0], (B,), xs.dtype)[0]
+    np.testing.assert_allclose(np.asarray(got), np.asarray(jax.vmap(f)(xs)), rtol=1e-14)
+    calls.clear()
+    scalarize.evaluate(closed.jaxpr, closed.consts, args)
+    assert not calls
+    # the kernel's own: float32 only (float64 keeps libdevice's)
+    assert fused._HW_MATH["sin"](jnp.zeros(4), jnp.float64) is None
+
+
 def test_kernel_takes_empty_leaves():
     """A leaf with no elements (alone in its dtype) has no columns to move."""
     B, T = 3, 4

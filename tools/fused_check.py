@@ -4,7 +4,8 @@ divergence flags and the wall time of each, side by side in one process.
     python tools/fused_check.py [--controllers pid,ladrc,smc,drsmc] [--batch 1600] [--horizon 2000]
                                 [--blocks 32,64]
 
---blocks also times the kernel at each block size (rollouts per program).
+--blocks also times the kernel at each block size (rollouts per program); --hw-math also
+times it with the GPU's own sines and cosines (fused.HW_MATH).
 """
 import argparse
 import time
@@ -26,6 +27,7 @@ def main():
     ap.add_argument("--horizon", type=int, default=2000)
     ap.add_argument("--mode", default="auto", help="fused loop mode (auto, xla, pallas, interpret)")
     ap.add_argument("--blocks", default="", help="block sizes to time the fused loop at (default: its own)")
+    ap.add_argument("--hw-math", action="store_true", help="also the kernel with the GPU's sin.approx/cos.approx")
     args = ap.parse_args()
     cfg = cfglib.load_config()
     arm0 = cfglib.arm_from_config(cfg)
@@ -49,6 +51,9 @@ def main():
                     name, resolve_backend(arm0, "mjx")), T, sensor=sensor, reducer=red))),
                 "fused scan": jax.jit(jax.vmap(loop.make_rollout(arm, ctrl, T, sensor=sensor, reducer=red))),
                 "fused loop": jax.jit(fused.make_batched(arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode))}
+        if args.hw_math:
+            runs["fused loop, hardware sin/cos"] = jax.jit(fused.make_batched(
+                arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, hw_math=True))
         for blk in [int(b) for b in args.blocks.split(",") if b]:
             runs[f"fused loop block {blk}"] = jax.jit(fused.make_batched(
                 arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, block=blk))

@@ -81,12 +81,15 @@ def main():
     ap.add_argument("--ptxas", default=shutil.which("ptxas"))
     ap.add_argument("--nvdisasm", default=shutil.which("nvdisasm"))
     ap.add_argument("--keep", default=None, help="folder to keep the PTX and SASS in")
+    ap.add_argument("--hw-math", action="store_true",
+                    help="the GPU's sin.approx / cos.approx in place of libdevice's (fused.HW_MATH)")
     args = ap.parse_args()
     got = _capture_triton()
     from drsmc_jax import config as cfglib, controllers, fused, objectives, tune
     from drsmc_jax.plant import resolve_backend
     if args.chunk:
         fused.CHUNK = args.chunk
+    fused.HW_MATH = args.hw_math
     cfg = cfglib.load_config()
     arm0 = cfglib.arm_from_config(cfg)
     st = tune.settings_from_config(cfg)
@@ -96,7 +99,8 @@ def main():
     arm = resolve_backend(arm0, "fused")
     out = args.keep or tempfile.mkdtemp()
     os.makedirs(out, exist_ok=True)
-    print(f"sm_90, batch {B}, horizon {T}, block {args.block or 'default'}, chunk {fused.CHUNK}, jax {jax.__version__}")
+    print(f"sm_90, batch {B}, horizon {T}, block {args.block or 'default'}, chunk {fused.CHUNK}, "
+          f"{'hardware' if args.hw_math else 'libdevice'} sin/cos, jax {jax.__version__}")
     for name in args.controllers.split(","):
         c = controllers.make(name, arm)
         p = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), cfglib.default_gains(cfg, c, arm.nj, arm))
