@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# Where a paper-budget pipeline's time goes on the device: train.pipeline run twice in one call,
+# the second reading the first's compilation cache, every line time-stamped and every XLA compile
+# logged with its duration (JAX_LOG_COMPILES):
+#   COLD_LIMIT=300 WARM_LIMIT=200 bash tools/device_compiles.sh   (PIPE_CTRL, PIPE_ARGS)
+. "$(dirname "$0")/device_env.sh"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
+python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())"
+export DRSMC_COMPILE_CACHE=/tmp/xla-cache JAX_LOG_COMPILES=1
+stamp() { python3 -u -c "
+import sys, time
+t0 = time.time()
+for line in sys.stdin:
+    print(f'{time.time() - t0:7.1f} {line}', end='', flush=True)"; }
+for run in cold warm; do
+  lim=COLD_LIMIT; [ $run = warm ] && lim=WARM_LIMIT
+  echo "=== [t=${SECONDS}s] pipeline ${PIPE_CTRL:-drsmc}, $run cache, limit ${!lim:-240}s"
+  t0=$(date +%s.%N)
+  timeout ${!lim:-240} python3 -m train.pipeline --controller ${PIPE_CTRL:-drsmc} --config configs/paper.toml \
+    --no-progress ${PIPE_ARGS:-} --out /tmp/pipe_$run 2>&1 | stamp | tee "$OUT/pipeline_$run.log" \
+    | grep -v "Finished tracing\|Finished jaxpr\|Compiling \|Persistent compilation cache hit" | cut -c1-220
+  t1=$(date +%s.%N)
+  echo "=== $run rc=${PIPESTATUS[0]} wall $(python3 -c "print(f'{$t1 - $t0:.1f}')") s" | tee -a "$OUT/pipeline_$run.log"
+done
+du -sh /tmp/xla-cache; ls /tmp/xla-cache | wc -l
+echo "=== [t=${SECONDS}s] done"
