@@ -128,7 +128,8 @@ def main():
             sass = subprocess.run([args.nvdisasm, cubin], capture_output=True, text=True).stdout
             n, body, ops = _loop_mix(sass)
             top = ", ".join(f"{k} {v}" for k, v in ops.most_common(8))
-            print(f"{name:<6} SASS: {n:,} instructions, step loop {body:,} (static, cold paths included): "
+            print(f"{name:<6} SASS: {n:,} instructions, step loop {body:,} = {body * 16 / 1024:.0f} KiB of code "
+                  f"(static, cold paths included): "
                   f"local loads {ops['LDL']}, local stores {ops['STL']}, global loads {ops['LDG']}; {top}")
 
 
