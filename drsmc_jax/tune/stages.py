@@ -173,7 +173,7 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
 
     # The excitation runs n_scenarios rollouts a call, so the training draw and the larger
     # validation draw (in chunks, the last padded) share one compiled rollout: on a GPU each
-    # such program is a compile of about 20 s (BENCHMARKS.md).
+    # such program is a Pallas compile of 9 s or more (BENCHMARKS.md).
     S_run = settings.n_scenarios
     sample = jax.jit(lambda key, S: sample_scenarios(key, S, arm, q0, settings.train, settings.horizon_s),
                      static_argnums=1)
@@ -181,6 +181,8 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
 
     def data(key, S):
         sc = sample(key, S)
+        if S == S_run:  # the training draw, every generation
+            return excite_chunk(sc)
         n = -(-S // S_run) * S_run
         sc = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], n - S, 0)]), sc)
         parts = [excite_chunk(jax.tree_util.tree_map(lambda x: x[i:i + S_run], sc)) for i in range(0, n, S_run)]
