@@ -9,10 +9,11 @@ from train import common
 @pytest.fixture
 def no_cache_dir():
     # the suite's own cache (conftest) is read once at the first compile; the setting is put back
-    saved = jax.config.jax_compilation_cache_dir
+    saved = jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs
     jax.config.update("jax_compilation_cache_dir", None)
     yield
-    jax.config.update("jax_compilation_cache_dir", saved)
+    jax.config.update("jax_compilation_cache_dir", saved[0])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", saved[1])
 
 
 def test_a_folder_already_set_wins(monkeypatch, tmp_path, no_cache_dir):
@@ -50,6 +51,16 @@ def test_an_unusable_folder_means_no_cache_and_a_note(monkeypatch, tmp_path, no_
 
 def test_commands_enable_it_before_main(monkeypatch, tmp_path, no_cache_dir):
     monkeypatch.setenv(compile_cache.ENV, str(tmp_path / "xla"))
+    monkeypatch.delenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", raising=False)
     seen = []
-    common.entry(lambda: seen.append(jax.config.jax_compilation_cache_dir))
-    assert seen == [str(tmp_path / "xla")]
+    common.entry(lambda: seen.append((jax.config.jax_compilation_cache_dir,
+                                      jax.config.jax_persistent_cache_min_compile_time_secs)))
+    assert seen == [(str(tmp_path / "xla"), 0.0)]  # every program kept, small ones too
+
+
+def test_jax_own_variable_keeps_its_say_on_what_is_kept(monkeypatch, tmp_path, no_cache_dir):
+    monkeypatch.setenv(compile_cache.ENV, str(tmp_path / "xla"))
+    monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "2.5")
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.5)  # what JAX read from it
+    assert compile_cache.enable(min_compile_secs=0.0) == str(tmp_path / "xla")
+    assert jax.config.jax_persistent_cache_min_compile_time_secs == 2.5

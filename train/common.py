@@ -67,8 +67,8 @@ def fail(msg: str) -> None:
 
 
 def entry(main) -> None:
-    """Run a command's main() with JAX's persistent compilation cache on (drsmc_jax.compile_cache):
-    every `python -m train.X` but the benchmarks, which time compiles, starts here."""
+    """Run a command's main() with JAX's persistent compilation cache on (drsmc_jax.compile_cache),
+    every program kept: every `python -m train.X` but the benchmarks, which time compiles, starts here."""
     from drsmc_jax import compile_cache
-    compile_cache.enable()
+    compile_cache.enable(min_compile_secs=0.0)
     main()
