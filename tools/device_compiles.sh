@@ -2,7 +2,7 @@
 # Where a paper-budget pipeline's time goes on the device: train.pipeline run twice in one call,
 # the second reading the first's compilation cache, every line time-stamped and every XLA compile
 # logged with its duration (JAX_LOG_COMPILES):
-#   COLD_LIMIT=300 WARM_LIMIT=200 bash tools/device_compiles.sh   (PIPE_CTRL, PIPE_ARGS)
+#   COLD_LIMIT=300 WARM_LIMIT=200 bash tools/device_compiles.sh   (PIPE_CTRL, PIPE_ARGS; a limit of 0 skips the run)
 # CHECK_LIMIT=150 first times the DRSMC kernel with libdevice's and the GPU's own sines
 # (tools/fused_check.py --hw-math) beside the scans, batch 1600.
 . "$(dirname "$0")/device_env.sh"
@@ -21,6 +21,7 @@ for line in sys.stdin:
     print(f'{time.time() - t0:7.1f} {line}', end='', flush=True)"; }
 for run in cold warm; do
   lim=COLD_LIMIT; [ $run = warm ] && lim=WARM_LIMIT
+  [ "${!lim:-240}" = 0 ] && continue  # 0 skips the run
   echo "=== [t=${SECONDS}s] pipeline ${PIPE_CTRL:-drsmc}, $run cache, limit ${!lim:-240}s"
   t0=$(date +%s.%N)
   timeout ${!lim:-240} python3 -m train.pipeline --controller ${PIPE_CTRL:-drsmc} --config configs/paper.toml \
