@@ -60,7 +60,8 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
     read once (gains, scenario), `carry` is what the loop updates, `x` the step's input.
     The kernel runs one rollout per GPU thread, `block` per program (default: 32, one
     warp, below 16384 rollouts, so a small batch still spreads over the multiprocessors;
-    else 128 on 4 warps). `hw_math` (default HW_MATH) picks the kernel's sines below."""
+    else 128 on 4 warps). `hw_math` (True, False or "auto"; default HW_MATH) picks the
+    kernel's sines (HW_MATH below)."""
     mode = resolve_mode(mode)
     kernel = mode in ("pallas", "interpret")
     B = jax.tree_util.tree_leaves(carry)[0].shape[0]
@@ -82,7 +83,8 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
     # the kernel contracts multiply-adds (the interpreter as a * b + c: the same numbers as
     # the XLA loop, through the same code path)
     fma = {"pallas": _fma_ptx, "interpret": lambda a, b, c: a * b + c}.get(mode)
-    own = _HW_MATH if mode == "pallas" and (HW_MATH if hw_math is None else hw_math) else {}
+    hw = HW_MATH if hw_math is None else hw_math
+    own = _HW_MATH if mode == "pallas" and (B < SMALL_BATCH if hw == "auto" else hw) else {}
 
     def one_step(fixed_objs, c_vecs, x_vecs, k, batch_shape):
         kk = scalarize.pack([k], ())
@@ -106,7 +108,7 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
 
         c_vecs, ys = jax.lax.scan(scan_body, c0, (x_leaves, jnp.arange(length, dtype=k_dtype)))
     else:
-        blk = block or (32 if B < 16384 else 128)
+        blk = block or (32 if B < SMALL_BATCH else 128)
         c_vecs, ys = _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds, length,
                                   one_step, blk, num_warps or max(1, blk // 32), mode == "interpret")
     carry = jax.tree_util.tree_unflatten(carry_tree, _leaves(c_vecs, c_kinds, B))
@@ -150,13 +152,17 @@ def _ptx_unary(op):
     return f
 
 
-# With HW_MATH, the kernel's float32 sines and cosines as the GPU's special-function unit
-# computes them (sin.approx / cos.approx: absolute error 2^-20.5 on [-pi, pi]) in place of
-# libdevice's routines, whose large-argument path keeps a local array and a loop in the step.
-# The loop's angles are bounded (q0 +- 2 pi, or the rollout is flagged diverged); float64 keeps
-# libdevice's. Off until timed on a GPU: the sm_90 build's step loop has 26 % fewer
-# instructions for DRSMC (6,777 against 9,208) but spills 23 % more (BENCHMARKS.md).
-HW_MATH = False
+# The kernel's float32 sines and cosines as the GPU's special-function unit computes them
+# (sin.approx / cos.approx: absolute error 2^-20.5 on [-pi, pi]) in place of libdevice's
+# routines, whose large-argument path keeps a local array and a loop in the step. The loop's
+# angles are bounded (q0 +- 2 pi, or the rollout is flagged diverged); float64 keeps
+# libdevice's. "auto": below SMALL_BATCH rollouts, where one warp a program runs latency-bound.
+# Measured on one H200 (2026-12-20, DRSMC, 2000 steps, same warm machine, BENCHMARKS.md):
+# batch 1600 20.55 -> 15.01 us a step (the step loop 144 -> 106 KiB of code, 26 % fewer
+# instructions); batch 32768 44.2 -> 48.2 us (it spills 23 % more, which costs where the GPU
+# is full); J_e the same to float32's spread (6.61e-2 relative to the fused scan both ways).
+HW_MATH = "auto"
+SMALL_BATCH = 16384  # below: 32 rollouts a program on one warp, and the hardware sines
 _HW_MATH = {"sin": _ptx_unary("sin.approx.f32"), "cos": _ptx_unary("cos.approx.f32")}
 
 

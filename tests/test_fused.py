@@ -105,6 +105,30 @@ def test_kernel_lowers_to_triton_without_a_gpu(cfg, setup, name):
     assert low.as_text().count("xla.gpu.triton") == 1  # one kernel for the whole loop
 
 
+def test_kernel_takes_the_hardware_sines_below_the_small_batch_bound(cfg, setup, monkeypatch):
+    """HW_MATH "auto": the kernel's sines go to the hardware's below SMALL_BATCH rollouts (measured
+    faster there, slower on a full GPU); True and False force them either way."""
+    arms, sc, red, sensor = setup
+    a = arms["fused"]
+    c = controllers.make("pid", a)
+    p = _batched_gains(cfg, c, a, sc.q0.shape[0])  # 3 rollouts
+    calls = []
+    seen = lambda x, dtype: calls.append(dtype)  # noqa: E731  (None: lowered as before)
+    monkeypatch.setattr(fused, "_HW_MATH", {"sin": seen, "cos": seen})
+
+    def lowered(**kw):
+        calls.clear()
+        jax.jit(fused.make_batched(a, c, 5, sensor=sensor, reducer=red, mode="pallas", **kw)).trace(
+            p, sc).lower(lowering_platforms=("cuda",))
+        return len(calls)
+
+    assert fused.HW_MATH == "auto" and lowered() > 0
+    monkeypatch.setattr(fused, "SMALL_BATCH", 3)
+    assert lowered() == 0 and lowered(hw_math=True) > 0
+    monkeypatch.setattr(fused, "SMALL_BATCH", 16384)
+    assert lowered(hw_math=False) == 0
+
+
 def test_kernel_records_fields_in_the_interpreter(cfg, setup):
     """The kernel's per-step stores (the ESO stage's recorded excitation), a batch that
     does not fill its last block, against the XLA loop of the same body."""

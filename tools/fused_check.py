@@ -5,7 +5,8 @@ divergence flags and the wall time of each, side by side in one process.
                                 [--blocks 32,64]
 
 --blocks also times the kernel at each block size (rollouts per program); --hw-math also
-times it with the GPU's own sines and cosines (fused.HW_MATH).
+times it with libdevice's and with the GPU's own sines and cosines (fused.HW_MATH; the
+plain "fused loop" row takes the default, "auto").
 """
 import argparse
 import time
@@ -27,7 +28,7 @@ def main():
     ap.add_argument("--horizon", type=int, default=2000)
     ap.add_argument("--mode", default="auto", help="fused loop mode (auto, xla, pallas, interpret)")
     ap.add_argument("--blocks", default="", help="block sizes to time the fused loop at (default: its own)")
-    ap.add_argument("--hw-math", action="store_true", help="also the kernel with the GPU's sin.approx/cos.approx")
+    ap.add_argument("--hw-math", action="store_true", help="also the kernel with libdevice's and with the GPU's sin/cos")
     args = ap.parse_args()
     cfg = cfglib.load_config()
     arm0 = cfglib.arm_from_config(cfg)
@@ -52,8 +53,9 @@ def main():
                 "fused scan": jax.jit(jax.vmap(loop.make_rollout(arm, ctrl, T, sensor=sensor, reducer=red))),
                 "fused loop": jax.jit(fused.make_batched(arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode))}
         if args.hw_math:
-            runs["fused loop, hardware sin/cos"] = jax.jit(fused.make_batched(
-                arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, hw_math=True))
+            for hw, tag in ((False, "libdevice"), (True, "hardware")):
+                runs[f"fused loop, {tag} sin/cos"] = jax.jit(fused.make_batched(
+                    arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, hw_math=hw))
         for blk in [int(b) for b in args.blocks.split(",") if b]:
             runs[f"fused loop block {blk}"] = jax.jit(fused.make_batched(
                 arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, block=blk))

@@ -82,7 +82,8 @@ def main():
     ap.add_argument("--nvdisasm", default=shutil.which("nvdisasm"))
     ap.add_argument("--keep", default=None, help="folder to keep the PTX and SASS in")
     ap.add_argument("--hw-math", action="store_true",
-                    help="the GPU's sin.approx / cos.approx in place of libdevice's (fused.HW_MATH)")
+                    help="the GPU's sin.approx / cos.approx in place of libdevice's (fused.HW_MATH; "
+                    "without it libdevice's, whatever the default)")
     args = ap.parse_args()
     got = _capture_triton()
     from drsmc_jax import config as cfglib, controllers, fused, objectives, tune
