@@ -51,7 +51,7 @@ def resolve_mode(mode: str) -> str:
 
 
 def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int | None = None,
-         num_warps: int | None = None, hw_math: bool | None = None):
+         num_warps: int | None = None, hw_math: bool | str | None = None):
     """`lax.scan` over a batch with `body`'s code rewritten per element (module doc).
 
     body(fixed, carry, x, k) -> (carry, y) is written for ONE rollout; here `fixed` and
@@ -335,7 +335,7 @@ def _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds
 def make_batched(arm, controller, horizon: int, *, sensor, reducer: loop.Reducer | None = None,
                  record=(), actuator=None, q_bound: float = 2 * np.pi, dq_bound: float = 50.0,
                  mode: str = "auto", block: int | None = None, num_warps: int | None = None,
-                 hw_math: bool | None = None):
+                 hw_math: bool | str | None = None):
     """`run(params, scenario)` for a batch: every leaf of params and scenario has the batch
     on axis 0 (rollout i runs params[i] on scenario[i]). With `reducer`, returns
     (reducer.finalize(acc), diverged) like `jax.vmap(loop.make_rollout(..., reducer=...))`;
@@ -386,6 +386,11 @@ def make_batched(arm, controller, horizon: int, *, sensor, reducer: loop.Reducer
         return out
 
     return run
+
+
+def as_trace(out: dict) -> loop.Trace:
+    """make_batched's recorded dict as a loop.Trace (None where not recorded)."""
+    return loop.Trace(**{f: out.get(f) for f in loop.ALL_FIELDS}, diverged=out["diverged"])
 
 
 LOOPS = ("auto", "scan", "fused")

@@ -4,9 +4,9 @@ divergence flags and the wall time of each, side by side in one process.
     python tools/fused_check.py [--controllers pid,ladrc,smc,drsmc] [--batch 1600] [--horizon 2000]
                                 [--blocks 32,64]
 
---blocks also times the kernel at each block size (rollouts per program); --hw-math also
-times it with libdevice's and with the GPU's own sines and cosines (fused.HW_MATH; the
-plain "fused loop" row takes the default, "auto").
+--blocks also times the kernel at each block size (rollouts per program); --hw-math times it
+with libdevice's and with the GPU's own sines and cosines (fused.HW_MATH) in place of the
+default's one row.
 """
 import argparse
 import time
@@ -50,9 +50,10 @@ def main():
         params = cbase_fix(name, params, p0)
         runs = {"mjx scan": jax.jit(jax.vmap(loop.make_rollout(resolve_backend(arm0, "mjx"), controllers.make(
                     name, resolve_backend(arm0, "mjx")), T, sensor=sensor, reducer=red))),
-                "fused scan": jax.jit(jax.vmap(loop.make_rollout(arm, ctrl, T, sensor=sensor, reducer=red))),
-                "fused loop": jax.jit(fused.make_batched(arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode))}
-        if args.hw_math:
+                "fused scan": jax.jit(jax.vmap(loop.make_rollout(arm, ctrl, T, sensor=sensor, reducer=red)))}
+        if not args.hw_math:  # with it, the two rows below (the default is one of them)
+            runs["fused loop"] = jax.jit(fused.make_batched(arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode))
+        else:
             for hw, tag in ((False, "libdevice"), (True, "hardware")):
                 runs[f"fused loop, {tag} sin/cos"] = jax.jit(fused.make_batched(
                     arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, hw_math=hw))

@@ -15,7 +15,7 @@ import numpy as np
 
 from drsmc_jax import controllers, objectives
 from drsmc_jax.controllers import base as cbase
-from drsmc_jax.loop import ALL_FIELDS, Trace
+from drsmc_jax.loop import ALL_FIELDS
 from drsmc_jax.metrics import chattering as torque_chattering
 from drsmc_jax.tune.gradient import refine
 from drsmc_jax.tune.search import GAResult, flatten, run_search
@@ -115,7 +115,7 @@ class NamedChecks:
             if use_fused:  # one kernel per call on a GPU
                 frun = fused.crossed(fused.make_batched(arm, ctrl, T, sensor=sensor, record=TRACE_FIELDS,
                                                         actuator=actuator))
-                run = jax.jit(lambda p, sc, frun=frun: _as_trace(frun(p, sc)))
+                run = jax.jit(lambda p, sc, frun=frun: fused.as_trace(frun(p, sc)))
             else:
                 one = make_rollout(arm, ctrl, T, sensor=sensor, actuator=actuator, record=TRACE_FIELDS,
                                    unroll=settings.unroll)
@@ -154,8 +154,10 @@ class NamedChecks:
             div = np.asarray(tr.diverged).reshape(P * ns, nn)
             for g, i in enumerate(idx):
                 spec, T, metrics = self._specs[i], self._T[i], self._metrics[i]
-                part = Trace(**{f: None if getattr(tr, f) is None else np.asarray(getattr(tr, f)).reshape(
-                    (P * ns, nn) + getattr(tr, f).shape[2:])[:, g, :T] for f in ALL_FIELDS}, diverged=div[:, g])
+
+                def pick(x):  # scenario g's first T steps, (sets x seeds, T, nj)
+                    return None if x is None else np.asarray(x).reshape((P * ns, nn) + x.shape[2:])[:, g, :T]
+                part = tr._replace(**{f: pick(getattr(tr, f)) for f in ALL_FIELDS}, diverged=div[:, g])
                 J, _ = objectives.law_objective(part, arm.dt, self._w, np.asarray(arm.rated_torque))
                 m = self._evaluate.scenario_metrics(part, spec, arm.dt, self._w.errors) if metrics else {}
                 vals = np.stack([np.asarray(J)] + [m[k] for k in metrics]
@@ -164,11 +166,6 @@ class NamedChecks:
         out = np.concatenate([per[i] for i in range(len(self._names))], 1)
         out = out.reshape((P, ns) + out.shape[1:]).mean(1)
         return np.where(np.isfinite(out), out, np.inf)
-
-
-def _as_trace(out: dict):
-    """The fused loop's recorded dict as a Trace."""
-    return Trace(**{f: out.get(f) for f in ALL_FIELDS}, diverged=out["diverged"])
 
 
 TABLE2 = ("M_p", "M_pp", "M_a")  # the metrics a guard scenario with a disturbance also holds

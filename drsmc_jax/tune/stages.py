@@ -22,7 +22,7 @@ from drsmc_jax import controllers, eso as eso_lib, fused, ga, objectives
 from drsmc_jax.config import ConfigError, default_gains, q0_from_config, sensor_from_config
 from drsmc_jax.controllers import base as cbase
 from drsmc_jax.linalg import spd_solve
-from drsmc_jax.loop import ALL_FIELDS, Trace, make_rollout
+from drsmc_jax.loop import make_rollout
 from drsmc_jax.nominal import make_nominal
 from drsmc_jax.tune.settings import HAS_ESO, TuneSettings, sample_scenarios
 from drsmc_jax.tune.space import _feasible, assemble, space_for
@@ -136,7 +136,7 @@ def _excitation(arm, cfg, horizon, unroll: int, use_fused: bool = False):
         def run(params, sc):
             S = sc.q0.shape[0]
             out = frun(jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (S,) + x.shape), params), sc)
-            return Trace(**{f: out.get(f) for f in ALL_FIELDS}, diverged=out["diverged"])
+            return fused.as_trace(out)
 
         return run, p
     run = make_rollout(arm, pid, horizon, sensor=sensor_from_config(cfg), record=rec, unroll=unroll)
