@@ -166,6 +166,7 @@ def _ptx_unary(op):
 # instructions); batch 32768 44.2 -> 48.2 us (it spills 23 % more, which costs where the GPU
 # is full); J_e the same to float32's spread (6.61e-2 relative to the fused scan both ways).
 HW_MATH = "auto"
+KERNEL_NAME = "drsmc_fused_loop"  # the GPU kernel's name, for profilers (tools/device_profile.sh)
 SMALL_BATCH = 16384  # below: 32 rollouts a program on one warp, and the hardware sines
 _HW_MATH = {"sin": _ptx_unary("sin.approx.f32"), "cos": _ptx_unary("cos.approx.f32")}
 
@@ -363,7 +364,8 @@ def _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds
         kw["compiler_params"] = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
     out_shape = [jax.ShapeDtypeStruct((Bp, w * n), d) for d, (w, n) in c_shape.items()] + \
         [jax.ShapeDtypeStruct((length, Bp, w * n), d) for d, (w, n) in y_shape.items()]
-    outs = pl.pallas_call(kernel, grid=(Bp // block,), out_shape=out_shape, interpret=interpret, **kw)(
+    outs = pl.pallas_call(kernel, grid=(Bp // block,), out_shape=out_shape, interpret=interpret,
+                          name=KERNEL_NAME, **kw)(
         *[in_arr[d] for d in in_keys], *[x_arr[d] for d in x_keys])
     c_out = dict(zip(c_keys, outs[:len(c_keys)]))
     y_out = dict(zip(y_keys, outs[len(c_keys):]))
