@@ -9,8 +9,12 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import functools
+
 import jax
 import jax.numpy as jnp
+
+from drsmc_jax import scalarize
 
 
 def fhan(x1, x2, r, h, eps: float = 0.0):
@@ -54,11 +58,25 @@ def td_init(q_d0) -> TDState:
 
 def td_update(p: TDParams, s: TDState, q_d, h: float, eps: float = 0.0) -> TDState:
     """Eq. 5, one step of period h: stage 1 tracks q_d, stage 2 tracks stage 1's velocity."""
-    q1 = s.q1 + h * s.q2
-    q2 = s.q2 + h * fhan(s.q1 - q_d, p.c * s.q2, p.r0, p.h0, eps)
-    p2 = s.p2 + h * s.q3
-    q3 = s.q3 + h * fhan(s.p2 - s.q2, p.c2 * s.q3, p.r1, p.h0, eps)
-    return TDState(q1, q2, p2, q3)
+    f = _fhan_call(eps) if SHARE_FHAN else functools.partial(fhan, eps=eps)
+    # both stages' arguments first, so the fused kernel can run the two calls as one
+    a1 = (s.q1 - q_d, p.c * s.q2, p.r0, p.h0)
+    a2 = (s.p2 - s.q2, p.c2 * s.q3, p.r1, p.h0)
+    f1, f2 = f(*a1), f(*a2)
+    return TDState(s.q1 + h * s.q2, s.q2 + h * f1, s.p2 + h * s.q3, s.q3 + h * f2)
+
+
+# The fused GPU kernel pairs the two stages' fhan calls into one piece of code
+# (scalarize.sharing). Off: offline (sm_90) it shrinks the DRSMC step loop 78 -> 73 KiB but
+# adds 5 % issued instructions and spills; unmeasured on a GPU (tools/fused_check.py --share).
+SHARE_FHAN = False
+
+
+@functools.lru_cache(maxsize=None)
+def _fhan_call(eps: float):
+    def td_fhan(x1, x2, r, h):
+        return fhan(x1, x2, r, h, eps)
+    return scalarize.shareable(td_fhan)
 
 
 def size_r0(rated_torque, mass_diag, frac: float = 0.8):

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from drsmc_jax import config as cfglib
-from drsmc_jax import controllers, fused, loop, objectives, scalarize, tune
+from drsmc_jax import controllers, fused, loop, objectives, scalarize, td, tune
 from drsmc_jax.loop import Reducer
 from drsmc_jax.plant import resolve_backend
 
@@ -454,9 +454,9 @@ def test_scalarize_runs_two_calls_of_a_shareable_function_as_one_loop(rng):
 
 def test_drsmc_kernel_runs_the_two_dynamics_as_one_piece_of_code(cfg, setup, monkeypatch):
     """The DRSMC kernel pairs the plant's dynamics with the nominal model's (one loop of two,
-    fused.SHARE_CALLS) below SMALL_BATCH rollouts; PID, with no nominal model, has nothing to
-    pair; the CPU loop pairs nothing (the interpreted kernel's values are checked against the
-    MJX scan above)."""
+    fused.SHARE_CALLS) below SMALL_BATCH rollouts, and with td.SHARE_FHAN the TD's two fhan
+    calls too; PID, with no nominal model and no TD, has nothing to pair; the CPU loop pairs
+    nothing (the interpreted kernel's values are checked against the MJX scan above)."""
     pairs = []
     paired = scalarize._paired_call
     monkeypatch.setattr(scalarize, "_paired_call", lambda eqn, a, b: (pairs.append(eqn.params["name"]),
@@ -464,14 +464,19 @@ def test_drsmc_kernel_runs_the_two_dynamics_as_one_piece_of_code(cfg, setup, mon
     arms, sc, red, sensor = setup
     a = arms["fused"]
     assert fused.SHARE_CALLS == "auto"
-    for name, mode, n, small in (("drsmc", "pallas", 1, 16384), ("pid", "pallas", 0, 16384),
-                                 ("drsmc", "xla", 0, 16384), ("drsmc", "pallas", 0, 3)):
+    dyn, both = ["shared__chain_dynamics"], ["shared__chain_dynamics", "shared__td_fhan"]
+    assert not td.SHARE_FHAN
+    for name, mode, want, small, fhan in (
+            ("drsmc", "pallas", dyn, 16384, False), ("drsmc", "pallas", both, 16384, True),
+            ("pid", "pallas", [], 16384, True), ("drsmc", "xla", [], 16384, True),
+            ("drsmc", "pallas", [], 3, True)):
         monkeypatch.setattr(fused, "SMALL_BATCH", small)  # "auto": paired below it (3 rollouts here)
+        monkeypatch.setattr(td, "SHARE_FHAN", fhan)
         c = controllers.make(name, a)
         pairs.clear()
         jax.jit(fused.make_batched(a, c, 5, sensor=sensor, reducer=red, mode=mode)).trace(
             _batched_gains(cfg, c, a, sc.q0.shape[0]), sc)
-        assert pairs == ["shared__chain_dynamics"] * n, (name, mode, small, pairs)
+        assert sorted(pairs) == want, (name, mode, small, pairs)
 
 
 def test_kernel_takes_empty_leaves():

@@ -22,7 +22,9 @@ def test_fhan_matches_eq6(rng):
     assert np.any(np.abs(want) < 0.999 * r) and np.any(np.isclose(np.abs(want), r))
 
 
-def test_td_cascade_matches_eq5():
+@pytest.mark.parametrize("share", [False, True])  # td.SHARE_FHAN: fhan as a shareable call
+def test_td_cascade_matches_eq5(share, monkeypatch):
+    monkeypatch.setattr(td, "SHARE_FHAN", share)
     rng = np.random.default_rng(7)  # its own draw: the shared rng's state depends on the tests run before
     T, nj = 800, 6
     qd = np.where(np.arange(T)[:, None] >= 100, rng.uniform(-0.4, 0.4, nj), 0.0) + 0.05 * np.sin(np.arange(T)[:, None] * 0.01)

@@ -7,7 +7,8 @@ divergence flags and the wall time of each, side by side in one process.
 --blocks also times the kernel at each block size (rollouts per program); --hw-math times it
 with libdevice's and with the GPU's own sines and cosines (fused.HW_MATH) in place of the
 default's one row; --share times it with the plant's and the nominal model's dynamics as
-one piece of code and as two (fused.SHARE_CALLS).
+one piece of code and as two (fused.SHARE_CALLS), and with the TD's two fhan calls paired too
+(td.SHARE_FHAN).
 """
 import argparse
 import time
@@ -17,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from drsmc_jax import compile_cache
 from drsmc_jax import config as cfglib
 from drsmc_jax import controllers, fused, loop, objectives, tune
 from drsmc_jax.plant import resolve_backend
@@ -33,6 +35,7 @@ def main():
     ap.add_argument("--share", action="store_true",
                     help="the kernel with and without the dynamics' calls paired (fused.SHARE_CALLS), not the MJX scan")
     args = ap.parse_args()
+    compile_cache.enable()  # a second run of the same kernels (under a profiler) skips their compiles
     cfg = cfglib.load_config()
     arm0 = cfglib.arm_from_config(cfg)
     st = tune.settings_from_config(cfg)
@@ -59,6 +62,9 @@ def main():
             for on in (False, True):
                 runs[f"fused loop, calls {'paired' if on else 'apart'}"] = jax.jit(fused.make_batched(
                     arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, share_calls=on))
+            if name in ("ladrc", "drsmc", "smc"):  # the TD's two fhan calls paired too (td.SHARE_FHAN)
+                runs["fused loop, calls paired, TD's too"] = fhan_shared(jax.jit(fused.make_batched(
+                    arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, share_calls=True)))
         elif not args.hw_math:  # with it, the two rows below (the default is one of them)
             runs["fused loop"] = jax.jit(fused.make_batched(arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode))
         else:
@@ -86,6 +92,19 @@ def main():
             rel = np.max(np.abs(J - ref)[ok] / np.maximum(np.abs(ref[ok]), 1e-12)) if ok.any() else float("nan")
             same_div = bool(np.all(np.asarray(out[tag][1]) == np.asarray(out["fused scan"][1])))
             print(f"{name:<6} {tag} vs fused scan: max rel |dJ_e| {rel:.2e}, same divergence flags {same_div}")
+
+
+def fhan_shared(f):
+    """f traced with the TD's two fhan calls shareable (td.SHARE_FHAN)."""
+    from drsmc_jax import td
+
+    def run(*a):
+        old, td.SHARE_FHAN = td.SHARE_FHAN, True
+        try:
+            return f(*a)
+        finally:
+            td.SHARE_FHAN = old
+    return run
 
 
 def cbase_fix(name, params, p0):
