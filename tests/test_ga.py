@@ -51,7 +51,7 @@ def test_ga_reaches_quadratic_optimum_per_joint():
 
 
 def test_infeasible_and_nan_rank_last_and_do_not_spread():
-    nj, d = 2, 2
+    nj = 2
     space = ga.make_space({"x": {"lo": 0.0, "hi": 1.0}, "y": {"lo": 0.0, "hi": 1.0}}, nj)
 
     def fit(genes):
