@@ -7,9 +7,8 @@ a smooth surrogate for gradients that tends to fhan as eps -> 0.
 """
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp

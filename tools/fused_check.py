@@ -33,7 +33,8 @@ def main():
     ap.add_argument("--blocks", default="", help="block sizes to time the fused loop at (default: its own)")
     ap.add_argument("--hw-math", action="store_true", help="also the kernel with libdevice's and with the GPU's sin/cos")
     ap.add_argument("--share", action="store_true",
-                    help="the kernel with and without the dynamics' calls paired (fused.SHARE_CALLS), not the MJX scan")
+                    help="the kernel with and without the dynamics' calls paired (fused.SHARE_CALLS), and with "
+                         "the TD's paired too (td.SHARE_FHAN), not the MJX scan")
     args = ap.parse_args()
     compile_cache.enable()  # a second run of the same kernels (under a profiler) skips their compiles
     cfg = cfglib.load_config()
