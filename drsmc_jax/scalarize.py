@@ -19,6 +19,7 @@ vmapped `lax.scan`.
 from __future__ import annotations
 
 import contextlib
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -41,14 +42,19 @@ _CALLS = {"pjit", "jit", "closed_call", "core_call", "remat", "checkpoint", "cus
           "custom_vjp_call", "custom_vjp_call_jaxpr"}
 
 
-class _Contract:
+class _State(threading.local):
     """Multiply-add contraction (see `contracting`): fma(a, b, c) or None, and the
-    products made so far, by id, to find `a * b` when it reaches an add; and the
-    primitives given their own lowering (`intrinsics`)."""
-    fma = None
-    products: dict = {}
-    intrinsics: dict = {}
-    sharing = False
+    products made so far, by id, to find `a * b` when it reaches an add; the primitives
+    given their own lowering (`intrinsics`); whether calls pair (`sharing`). Per thread,
+    so programs may be traced in threads at once (tune.api's compiles ahead)."""
+    def __init__(self):
+        self.fma = None
+        self.products = {}
+        self.intrinsics = {}
+        self.sharing = False
+
+
+_ctx = _State()
 
 
 @contextlib.contextmanager
@@ -56,12 +62,12 @@ def intrinsics(fns: dict):
     """Within this block, an elementwise primitive named in `fns` (e.g. "sin") on vectors
     becomes fns[name](*vectors, dtype) where that returns one (None: the primitive as it is),
     e.g. a target's hardware approximation in place of a library routine."""
-    old = _Contract.intrinsics
-    _Contract.intrinsics = dict(fns)
+    old = _ctx.intrinsics
+    _ctx.intrinsics = dict(fns)
     try:
         yield
     finally:
-        _Contract.intrinsics = old
+        _ctx.intrinsics = old
 
 
 SHARED = "shared__"  # name prefix of a call `evaluate` may run once for two call sites
@@ -83,12 +89,12 @@ def sharing(on: bool = True):
     as one loop of two iterations: its code appears once. For a GPU kernel whose step is
     too long for the instruction cache (the plant's and the nominal model's dynamics,
     BENCHMARKS.md); the values are those of the two calls."""
-    old = _Contract.sharing
-    _Contract.sharing = on
+    old = _ctx.sharing
+    _ctx.sharing = on
     try:
         yield
     finally:
-        _Contract.sharing = old
+        _ctx.sharing = old
 
 
 @contextlib.contextmanager
@@ -97,20 +103,20 @@ def contracting(fma):
     becomes fma(a, b, c): one rounding and one instruction where the target has FMA
     (Triton keeps multiply and add apart, as `mul.rn` / `add.rn`). The product, if
     nothing else reads it, is dead code for the compiler."""
-    old = _Contract.fma, _Contract.products
-    _Contract.fma, _Contract.products = fma, {}
+    old = _ctx.fma, _ctx.products
+    _ctx.fma, _ctx.products = fma, {}
     try:
         yield
     finally:
-        _Contract.fma, _Contract.products = old
+        _ctx.fma, _ctx.products = old
 
 
 def _contract(name, elems, shape, dtype):
-    if _Contract.fma is None or name not in ("add", "sub") or not jnp.issubdtype(dtype, jnp.floating):
+    if _ctx.fma is None or name not in ("add", "sub") or not jnp.issubdtype(dtype, jnp.floating):
         return None
 
     def product(x):
-        hit = None if is_const(x) else _Contract.products.get(id(x))
+        hit = None if is_const(x) else _ctx.products.get(id(x))
         return hit[1:] if hit is not None and hit[0] is x else None
 
     def vec(x):
@@ -119,9 +125,9 @@ def _contract(name, elems, shape, dtype):
     x, y = elems
     px, py = product(x), product(y)
     if px is not None:
-        return _Contract.fma(*px, vec(y) if name == "add" else -vec(y))
+        return _ctx.fma(*px, vec(y) if name == "add" else -vec(y))
     if py is not None:
-        return _Contract.fma(py[0] if name == "add" else -py[0], py[1], vec(x))
+        return _ctx.fma(py[0] if name == "add" else -py[0], py[1], vec(x))
     return None
 
 
@@ -206,13 +212,13 @@ def _bind_elementwise(prim, avals_in, aval_out, elems, params):
         if is_const(e) or np.shape(e) != shape:
             e = jnp.broadcast_to(jnp.asarray(e, a.dtype), shape)
         args.append(e)
-    own = _Contract.intrinsics.get(name)
+    own = _ctx.intrinsics.get(name)
     out = None if own is None else own(*args, aval_out.dtype)
     if out is not None:
         return out
     out = prim.bind(*args, **params)
-    if name == "mul" and _Contract.fma is not None:
-        _Contract.products[id(out)] = (out, args[0], args[1])
+    if name == "mul" and _ctx.fma is not None:
+        _ctx.products[id(out)] = (out, args[0], args[1])
     return out
 
 
@@ -246,7 +252,7 @@ def evaluate(jaxpr, consts, args) -> list:
         ins = [read(v) for v in eqn.invars]
         if n in done:
             outs = done.pop(n)
-        elif _Contract.sharing and _shared_name(eqn):
+        elif _ctx.sharing and _shared_name(eqn):
             mate = next((m for m in range(n + 1, len(jaxpr.eqns)) if m not in done
                          and _same_call(eqn, jaxpr.eqns[m]) and all(ready(v) for v in jaxpr.eqns[m].invars)), None)
             pair = None if mate is None else _paired_call(eqn, ins, [read(v) for v in jaxpr.eqns[mate].invars])

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
+import threading
 from typing import Callable, NamedTuple
 
 import jax
@@ -305,6 +306,50 @@ def pipeline(arm, cfg: dict, controller: str, settings: TuneSettings, *, start=N
                                                         actuator=actuator, bounds=joint_bounds(cfg, controller),
                                                         table="joint")))
     checks = named_checks(arm, cfg, settings, controller, actuator)  # compiled once for all stages
+    ahead = []
+    if PRECOMPILE and checks is not None:
+        ahead.append(lambda: checks(_one(base)))
+    if PRECOMPILE and controller in HAS_ESO and jax.config.jax_compilation_cache_dir:
+        # the ESO stage's guard and the law stage score through this program: a new closure
+        # each, so only the persistent cache carries the compile over
+        ahead.append(lambda: law_stage(arm, cfg, controller, settings, base, sharding=sharding,
+                                       actuator=actuator).evaluate(_one(base)))
+    worker = compile_ahead(ahead)
+    try:
+        out = _run_plan(plan, arm, cfg, controller, base, checks, actuator, actuator_id, checkpoint_dir, resume,
+                        sharding, progress, on_stage)
+    finally:
+        if worker is not None:
+            worker.join()
+    return out
+
+
+# Compile the guard's programs in a thread while the first stage compiles and searches: XLA
+# compiles (and, on a GPU, Triton builds the kernels) outside the GIL, so they overlap. Not in
+# the paper; it changes no number (the same programs, the results discarded).
+PRECOMPILE = True
+
+
+def compile_ahead(tasks) -> threading.Thread | None:
+    """Run each task (a call that compiles its programs by running them once) in one daemon
+    thread, best effort: a task that fails is left to fail where the pipeline calls it, with
+    its own message."""
+    if not tasks:
+        return None
+
+    def run():
+        for task in tasks:
+            try:
+                task()
+            except Exception:  # noqa: BLE001  (the same call on the pipeline's path raises it)
+                pass
+    worker = threading.Thread(target=run, name="drsmc-compile-ahead", daemon=True)
+    worker.start()
+    return worker
+
+
+def _run_plan(plan, arm, cfg, controller, base, checks, actuator, actuator_id, checkpoint_dir, resume, sharding,
+              progress, on_stage) -> dict:
     out = {}
     for tag, st_settings, make in plan:
         st = make(base)
