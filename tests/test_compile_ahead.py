@@ -35,8 +35,9 @@ def test_compile_ahead_runs_every_task_and_leaves_failures_to_the_caller():
         ran.append("bad")
         raise ValueError("left to the pipeline's own call")
 
-    worker = api.compile_ahead([bad, lambda: ran.append("good")])
-    worker.join(10)
-    assert not worker.is_alive() and worker.daemon
-    assert ran == ["bad", "good"]
-    assert api.compile_ahead([]) is None
+    workers = api.compile_ahead([bad, lambda: ran.append("good")])
+    for w in workers:
+        w.join(10)
+    assert len(workers) == 2 and all(w.daemon and not w.is_alive() for w in workers)
+    assert sorted(ran) == ["bad", "good"]
+    assert api.compile_ahead([]) == []

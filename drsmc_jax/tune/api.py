@@ -314,38 +314,36 @@ def pipeline(arm, cfg: dict, controller: str, settings: TuneSettings, *, start=N
         # each, so only the persistent cache carries the compile over
         ahead.append(lambda: law_stage(arm, cfg, controller, settings, base, sharding=sharding,
                                        actuator=actuator).evaluate(_one(base)))
-    worker = compile_ahead(ahead)
+    workers = compile_ahead(ahead)
     try:
         out = _run_plan(plan, arm, cfg, controller, base, checks, actuator, actuator_id, checkpoint_dir, resume,
                         sharding, progress, on_stage)
     finally:
-        if worker is not None:
-            worker.join()
+        for w in workers:
+            w.join()
     return out
 
 
-# Compile the guard's programs in a thread while the first stage compiles and searches: XLA
+# Compile the guard's programs in threads while the first stage compiles and searches: XLA
 # compiles (and, on a GPU, Triton builds the kernels) outside the GIL, so they overlap. Not in
 # the paper; it changes no number (the same programs, the results discarded).
 PRECOMPILE = True
 
 
-def compile_ahead(tasks) -> threading.Thread | None:
-    """Run each task (a call that compiles its programs by running them once) in one daemon
-    thread, best effort: a task that fails is left to fail where the pipeline calls it, with
-    its own message."""
-    if not tasks:
-        return None
-
-    def run():
-        for task in tasks:
-            try:
-                task()
-            except Exception:  # noqa: BLE001  (the same call on the pipeline's path raises it)
-                pass
-    worker = threading.Thread(target=run, name="drsmc-compile-ahead", daemon=True)
-    worker.start()
-    return worker
+def compile_ahead(tasks) -> list[threading.Thread]:
+    """Run each task (a call that compiles its programs by running them once) in a daemon
+    thread of its own, so their compiles overlap too; best effort: a task that fails is left
+    to fail where the pipeline calls it, with its own message. Returns the started threads."""
+    def run(task):
+        try:
+            task()
+        except Exception:  # noqa: BLE001  (the same call on the pipeline's path raises it)
+            pass
+    workers = [threading.Thread(target=run, args=(t,), name=f"drsmc-compile-ahead-{i}", daemon=True)
+               for i, t in enumerate(tasks)]
+    for w in workers:
+        w.start()
+    return workers
 
 
 def _run_plan(plan, arm, cfg, controller, base, checks, actuator, actuator_id, checkpoint_dir, resume, sharding,
