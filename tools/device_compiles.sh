@@ -17,6 +17,7 @@ if [ "${CHECK_LIMIT:-0}" != 0 ]; then
     ${CHECK_ARGS:---hw-math} 2>&1 | grep -v Warning | tee "$OUT/fused_check.log"
 fi
 export DRSMC_COMPILE_CACHE=${PIPE_CACHE:-/tmp/xla-cache} JAX_LOG_COMPILES=1
+tag=${PIPE_AHEAD:+_ahead$PIPE_AHEAD}  # in the runs' folder and log names, so the two sides of an A/B differ
 pipe=(-m train.pipeline)  # PIPE_AHEAD=0: without the guard's compiles ahead (tune.api.PRECOMPILE off)
 [ "${PIPE_AHEAD:-1}" = 0 ] && pipe=(-c "from drsmc_jax.tune import api; api.PRECOMPILE = False
 from train import common, pipeline; common.entry(pipeline.main)")
@@ -31,10 +32,10 @@ for run in cold warm; do
   echo "=== [t=${SECONDS}s] pipeline ${PIPE_CTRL:-drsmc}, $run cache ($DRSMC_COMPILE_CACHE), compiles ahead ${PIPE_AHEAD:-1}, limit ${!lim:-240}s"
   t0=$(date +%s.%N)
   timeout ${!lim:-240} python3 "${pipe[@]}" --controller ${PIPE_CTRL:-drsmc} --config configs/paper.toml \
-    --no-progress ${PIPE_ARGS:-} --out /tmp/pipe_$run${PIPE_AHEAD:+_ahead$PIPE_AHEAD} 2>&1 | stamp | tee "$OUT/pipeline_$run${PIPE_AHEAD:+_ahead$PIPE_AHEAD}.log" \
+    --no-progress ${PIPE_ARGS:-} --out /tmp/pipe_$run$tag 2>&1 | stamp | tee "$OUT/pipeline_$run$tag.log" \
     | grep -v "Finished tracing\|Finished jaxpr\|Compiling \|Persistent compilation cache hit" | cut -c1-220
   t1=$(date +%s.%N)
-  echo "=== $run rc=${PIPESTATUS[0]} wall $(python3 -c "print(f'{$t1 - $t0:.1f}')") s" | tee -a "$OUT/pipeline_$run${PIPE_AHEAD:+_ahead$PIPE_AHEAD}.log"
+  echo "=== $run rc=${PIPESTATUS[0]} wall $(python3 -c "print(f'{$t1 - $t0:.1f}')") s" | tee -a "$OUT/pipeline_$run$tag.log"
 done
-du -sh /tmp/xla-cache; ls /tmp/xla-cache | wc -l
+du -sh "$DRSMC_COMPILE_CACHE"; ls "$DRSMC_COMPILE_CACHE" | wc -l
 echo "=== [t=${SECONDS}s] done"

@@ -306,18 +306,31 @@ def pipeline(arm, cfg: dict, controller: str, settings: TuneSettings, *, start=N
                                                         actuator=actuator, bounds=joint_bounds(cfg, controller),
                                                         table="joint")))
     checks = named_checks(arm, cfg, settings, controller, actuator)  # compiled once for all stages
-    ahead = []
+    ahead = []  # each task binds the start: the loop below moves `base` on while they run
     if PRECOMPILE and checks is not None:
-        ahead.append(lambda: checks(_one(base)))
+        ahead.append(lambda b=base: checks(_one(b)))
     if PRECOMPILE and controller in HAS_ESO and jax.config.jax_compilation_cache_dir:
         # the ESO stage's guard and the law stage score through this program: a new closure
         # each, so only the persistent cache carries the compile over
-        ahead.append(lambda: law_stage(arm, cfg, controller, settings, base, sharding=sharding,
-                                       actuator=actuator).evaluate(_one(base)))
+        ahead.append(lambda b=base: law_stage(arm, cfg, controller, settings, b, sharding=sharding,
+                                              actuator=actuator).evaluate(_one(b)))
     workers = compile_ahead(ahead)
     try:
-        out = _run_plan(plan, arm, cfg, controller, base, checks, actuator, actuator_id, checkpoint_dir, resume,
-                        sharding, progress, on_stage)
+        out = {}
+        for tag, st_settings, make in plan:
+            st = make(base)
+            ckpt = checkpoint_path(checkpoint_dir, tag)
+            # resuming a pipeline continues its stages that have a checkpoint and starts the rest
+            r = tune_stage(arm, cfg, controller, st, st_settings, tag, base, actuator=actuator,
+                           actuator_id=actuator_id, checkpoint_dir=checkpoint_dir,
+                           resume=resume and ckpt is not None and ckpt.is_file(),
+                           sharding=sharding, progress=progress, checks=checks)
+            out[tag] = r
+            if on_stage is not None:
+                on_stage(tag, st, st_settings, r)
+            if r.stopped:
+                break
+            base = r.params
     finally:
         for w in workers:
             w.join()
@@ -344,22 +357,3 @@ def compile_ahead(tasks) -> list[threading.Thread]:
     for w in workers:
         w.start()
     return workers
-
-
-def _run_plan(plan, arm, cfg, controller, base, checks, actuator, actuator_id, checkpoint_dir, resume, sharding,
-              progress, on_stage) -> dict:
-    out = {}
-    for tag, st_settings, make in plan:
-        st = make(base)
-        ckpt = checkpoint_path(checkpoint_dir, tag)
-        # resuming a pipeline continues its stages that have a checkpoint and starts the rest
-        r = tune_stage(arm, cfg, controller, st, st_settings, tag, base, actuator=actuator, actuator_id=actuator_id,
-                       checkpoint_dir=checkpoint_dir, resume=resume and ckpt is not None and ckpt.is_file(),
-                       sharding=sharding, progress=progress, checks=checks)
-        out[tag] = r
-        if on_stage is not None:
-            on_stage(tag, st, st_settings, r)
-        if r.stopped:
-            break
-        base = r.params
-    return out
