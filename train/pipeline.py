@@ -32,10 +32,11 @@ from train import simulate, tuning_cli  # noqa: E402
 from train.common import fail  # noqa: E402
 
 
-def run_one(args, cfg, arm, settings, sharding, controller: str, actuator=None, actuator_id: str = "") -> dict:
+def run_one(args, cfg, arm, settings, sharding, controller: str, actuator=None, actuator_id: str = "",
+            then: str | None = None) -> dict:
     """tune.pipeline for one controller (`actuator` in the loop, default ideal); each stage's
     gains are written as it ends (<c>_eso.json, <c>_law.json, then <c>.json, the fine-tuned
-    result)."""
+    result). `then`: the controller tuned next, whose programs compile ahead meanwhile."""
     print(f"=== {controller} ===")
     labels = {f"{controller}_eso": "J"}
     results = {}
@@ -52,7 +53,7 @@ def run_one(args, cfg, arm, settings, sharding, controller: str, actuator=None, 
     try:
         tune.pipeline(arm, cfg, controller, settings, sharding=sharding, actuator=actuator, actuator_id=actuator_id,
                       checkpoint_dir=pathlib.Path(args.out),
-                      resume=args.resume, progress=not args.no_progress, on_stage=write)
+                      resume=args.resume, progress=not args.no_progress, on_stage=write, then=then)
     except (FileNotFoundError, ValueError) as exc:
         fail(str(exc))
     return results.get(controller) or list(results.values())[-1]
@@ -63,7 +64,8 @@ def main(argv=None):
     cfg, arm, settings, sharding = tuning_cli.setup(args)
     names = controllers.names() if args.controller == "all" else (args.controller,)
     act, act_id = tuning_cli.load_actuator(args.net, arm) if args.net else (None, "")
-    results = {n: run_one(args, cfg, arm, settings, sharding, n, act, act_id) for n in names}
+    results = {n: run_one(args, cfg, arm, settings, sharding, n, act, act_id, then=nxt)
+               for n, nxt in zip(names, names[1:] + (None,))}
     if args.controller == "all":
         for scen in ("square", "disturbance"):
             simulate.compare(cfg, arm, scen, out=args.out, gains_dir=args.out, config_file=args.config,

@@ -111,14 +111,12 @@ def tune_seed(args, cfg, arm, sharding, seed: int, out: pathlib.Path, actuator=N
     settings = tune.settings_from_config(cfg_s)
     a = copy.copy(args)
     a.out = str(out)
-    paths = {}
-    for name in NAMES:
-        final = out / f"{name}.json"
-        if not (args.resume and final.is_file()):
-            r = pipeline.run_one(a, cfg_s, arm, settings, sharding, name, actuator, actuator_id)
-            if r.get("stopped"):
-                fail(f"tuning {name} (seed {seed}) stopped early; rerun with --resume")
-        paths[name] = final
+    paths = {n: out / f"{n}.json" for n in NAMES}
+    todo = [n for n in NAMES if not (args.resume and paths[n].is_file())]
+    for name, nxt in zip(todo, todo[1:] + [None]):  # the next one's programs compile meanwhile
+        r = pipeline.run_one(a, cfg_s, arm, settings, sharding, name, actuator, actuator_id, then=nxt)
+        if r.get("stopped"):
+            fail(f"tuning {name} (seed {seed}) stopped early; rerun with --resume")
     return paths
 
 

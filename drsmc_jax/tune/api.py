@@ -280,21 +280,13 @@ def joint_bounds(cfg: dict, controller: str) -> dict:
     return {**b.get(f"eso_{controller}", {}), **b[controller]}
 
 
-def pipeline(arm, cfg: dict, controller: str, settings: TuneSettings, *, start=None, sharding=None,
-             actuator=None, actuator_id: str = "", checkpoint_dir: pathlib.Path | None = None, resume: bool = False,
-             progress: bool = True, on_stage: Callable | None = None) -> dict:
-    """Sec. 3.1 for one controller: the ESO under J (laws with one), the law under J_e with
-    that ESO, then a joint fine-tune of both under J_e (generations // 3, at least 2).
-    `actuator` (e.g. the learned actuation network) is in the loop of the law and fine-tune
-    stages and of every guard; the ESO stage replays ideal-actuator excitation (the
-    fine-tune then co-tunes the observer with the actuator in the loop).
-    Each stage starts from the one before and is guarded against it. `on_stage(tag,
-    stage, settings, result)` is called after each (to write its gains before the next
-    starts). With `resume`, the stages that have a checkpoint in `checkpoint_dir` continue
-    from it and the others start. Returns {tag: TuneResult}; tags "<c>_eso", "<c>_law", "<c>"."""
-    ctrl = controllers.make(controller, arm)
+def _start(arm, cfg: dict, controller: str, start):
     from drsmc_jax.config import default_gains
-    base = default_gains(cfg, ctrl, arm.nj, arm) if start is None else start
+    return default_gains(cfg, controllers.make(controller, arm), arm.nj, arm) if start is None else start
+
+
+def _plan(arm, cfg: dict, controller: str, settings: TuneSettings, sharding, actuator) -> list:
+    """The pipeline's stages: (tag, settings, base -> Stage) each."""
     fine = dataclasses.replace(settings, ga=settings.ga._replace(generations=max(2, settings.ga.generations // 3)))
     plan = []
     if controller in HAS_ESO:
@@ -305,15 +297,33 @@ def pipeline(arm, cfg: dict, controller: str, settings: TuneSettings, *, start=N
     plan.append((controller, fine, lambda b: law_stage(arm, cfg, controller, fine, b, sharding=sharding,
                                                         actuator=actuator, bounds=joint_bounds(cfg, controller),
                                                         table="joint")))
+    return plan
+
+
+def pipeline(arm, cfg: dict, controller: str, settings: TuneSettings, *, start=None, sharding=None,
+             actuator=None, actuator_id: str = "", checkpoint_dir: pathlib.Path | None = None, resume: bool = False,
+             progress: bool = True, on_stage: Callable | None = None, then: str | None = None) -> dict:
+    """Sec. 3.1 for one controller: the ESO under J (laws with one), the law under J_e with
+    that ESO, then a joint fine-tune of both under J_e (generations // 3, at least 2).
+    `actuator` (e.g. the learned actuation network) is in the loop of the law and fine-tune
+    stages and of every guard; the ESO stage replays ideal-actuator excitation (the
+    fine-tune then co-tunes the observer with the actuator in the loop).
+    Each stage starts from the one before and is guarded against it. `on_stage(tag,
+    stage, settings, result)` is called after each (to write its gains before the next
+    starts). With `resume`, the stages that have a checkpoint in `checkpoint_dir` continue
+    from it and the others start. `then`: the controller whose pipeline runs next (as in
+    `--controller all`), whose programs compile ahead beside this one's (ahead_tasks).
+    Returns {tag: TuneResult}; tags "<c>_eso", "<c>_law", "<c>"."""
+    base = _start(arm, cfg, controller, start)
+    plan = _plan(arm, cfg, controller, settings, sharding, actuator)
     checks = named_checks(arm, cfg, settings, controller, actuator)  # compiled once for all stages
-    ahead = []  # each task binds the start: the loop below moves `base` on while they run
-    if PRECOMPILE and checks is not None:
-        ahead.append(lambda b=base: checks(_one(b)))
-    if PRECOMPILE and controller in HAS_ESO and jax.config.jax_compilation_cache_dir:
-        # the ESO stage's guard and the law stage score through this program: a new closure
-        # each, so only the persistent cache carries the compile over
-        ahead.append(lambda b=base: law_stage(arm, cfg, controller, settings, b, sharding=sharding,
-                                              actuator=actuator).evaluate(_one(b)))
+    ahead = []
+    if PRECOMPILE:  # each task binds the start: the loop below moves `base` on while they run
+        ahead = ahead_tasks(arm, cfg, controller, settings, base, checks=checks, sharding=sharding,
+                            actuator=actuator, first=False)
+        if then is not None and _stages_ahead():
+            nxt = _start(arm, cfg, then, None)
+            ahead += ahead_tasks(arm, cfg, then, settings, nxt, checks="auto", sharding=sharding, actuator=actuator)
     workers = compile_ahead(ahead)
     try:
         out = {}
@@ -357,3 +367,69 @@ def compile_ahead(tasks) -> list[threading.Thread]:
     for w in workers:
         w.start()
     return workers
+
+
+def ahead_tasks(arm, cfg: dict, controller: str, settings: TuneSettings, base, *, checks="auto", sharding=None,
+                actuator=None, first: bool = True) -> list:
+    """What compiles ahead for `controller`'s pipeline from the gains `base`: the named checks
+    (`checks`: a NamedChecks, None, or "auto": named_checks, built in the task's thread) and,
+    with the persistent compilation cache on (a stage is a new closure, so only that cache
+    carries its compile over), each stage's validation scorer (the law stage's is also the ESO
+    stage's guard) and, with AHEAD_STAGES, its GA fitness on its first population. The
+    fine-tune scores through the law stage's program (its genes are decoded apart), so it adds
+    nothing. `first=False` leaves the first stage out: the pipeline's own thread compiles it."""
+    if checks == "auto":
+        tasks = [lambda: _score_checks(named_checks(arm, cfg, settings, controller, actuator), base)]
+    else:
+        tasks = [] if checks is None else [lambda: checks(_one(base))]
+    if not _cache_on():
+        return tasks
+    stages = [(tag, s, make) for tag, s, make in _plan(arm, cfg, controller, settings, sharding, actuator)
+              if tag != controller]
+    fitness = _stages_ahead()
+    tasks += [lambda s=s, make=make: _run_stage_once(make(base), s, arm.nj, base, sharding, fitness)
+              for _, s, make in stages[0 if first else 1:]]
+    return tasks
+
+
+# Also run the stages' GA fitness ahead, and the next controller's programs (`pipeline(then=)`):
+# "auto" where JAX's default backend is not the CPU. There a kernel runs in milliseconds while
+# its build takes 10-35 s; on the 2-core CPU four tiny pipelines (`--controller all`) took 791 s
+# with them against 678 s without (2026-12-20, BENCHMARKS.md): the runs ahead repeat the
+# search's own work on the same two cores. False: the guard's programs alone (the named checks
+# and the law stage's validation scorer), as the CPU does.
+AHEAD_STAGES = "auto"
+
+
+def _stages_ahead() -> bool:
+    if AHEAD_STAGES == "auto":
+        return jax.default_backend() != "cpu"
+    return bool(AHEAD_STAGES)
+
+
+def _cache_on() -> bool:
+    return bool(jax.config.jax_compilation_cache_dir)
+
+
+def _score_checks(checks, base) -> None:
+    if checks is not None:
+        checks(_one(base))
+
+
+def _run_stage_once(stage: Stage, settings: TuneSettings, nj: int, base, sharding, fitness: bool = True) -> None:
+    """Run a stage's fitness (unless fitness=False) on the population its search starts from,
+    and its validation scorer on `base`, once each (what they compute is thrown away)."""
+    if fitness:
+        _run_fitness_once(stage, settings, nj, base, sharding)
+    jax.block_until_ready(stage.evaluate(_one(base)))
+
+
+def _run_fitness_once(stage: Stage, settings: TuneSettings, nj: int, base, sharding) -> None:
+    from drsmc_jax import optim
+    from drsmc_jax.tune.search import INIT_KEY
+    opt = optim.make(settings.optimizer, settings.ga, nj, len(stage.space.names), settings.cma_std)
+    key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), INIT_KEY)  # as run_search starts
+    genes = opt.init(key, [encode(stage.space, base)])["genes"]
+    if sharding is not None:
+        genes = jax.device_put(genes, sharding)
+    jax.block_until_ready(stage.fitness(genes, jax.random.PRNGKey(0)))
