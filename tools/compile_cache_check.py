@@ -46,14 +46,15 @@ def main():
     for seed in [int(x) for x in args.seeds.split(",")]:
         events.clear()
         t0 = time.perf_counter()
-        pipeline.main(TINY + ["--controller", args.controller, "--out", f"/tmp/compile_cache_check/seed{seed}", "--set", f"tune.seed={seed}"])
+        pipeline.main(TINY + ["--controller", args.controller, "--out", f"/tmp/compile_cache_check/seed{seed}",
+                              "--set", f"tune.seed={seed}"])
         wall = time.perf_counter() - t0
         for name, v in sorted(events.items()):
             if "compile" in name or "cache" in name:
                 print(f"seed {seed}: {name}: n={len(v)} total={sum(v):.1f}s", file=sys.stderr)
-        print(f"seed {seed}: {args.controller} pipeline wall {wall:.1f}s (compiles ahead "
-              f"{'on' if api.PRECOMPILE else 'off'}, stages {args.ahead_stages}{', not the next' if args.no_next else ''})",
-              file=sys.stderr)
+        ahead = f"{'on' if api.PRECOMPILE else 'off'}, stages {args.ahead_stages}"
+        print(f"seed {seed}: {args.controller} pipeline wall {wall:.1f}s (compiles ahead {ahead}"
+              f"{', not the next' if args.no_next else ''})", file=sys.stderr)
 
 
 if __name__ == "__main__":
