@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from drsmc_jax import metrics
+from drsmc_jax import metrics, objectives
 from drsmc_jax.objectives import ERROR_CONVENTIONS as CONVENTIONS  # the same two J_e is written on
 from drsmc_jax.scenario import ScenarioSpec
 CONVENTION_TITLES = {"paper": "errors: paper convention (e1 = law's reference - measured angle, Eq. 15)",
@@ -39,12 +39,16 @@ def error_signals(trace, convention: str = "raw"):
     return trace.q_law - trace.q_meas, trace.q_meas
 
 
-def scenario_metrics(trace, spec: ScenarioSpec, dt: float, convention: str = "raw") -> dict:
+def scenario_metrics(trace, spec: ScenarioSpec, dt: float, convention: str = "raw", law_w=None,
+                     u_scale=None) -> dict:
     """Per-joint metrics for a (batched or single) trace of the scenario `spec`.
 
     Step metrics apply to square/smooth_step references (first step window);
     Table 2 metrics to scenarios with a disturbance. `convention` picks the
     error (see the module docstring); chattering (of the torque) is the same in both.
+    With `law_w` (objectives.LawWeights) the tuner's objective J_e (Eqs. 26-27 and the
+    effort term, J4 normalised by `u_scale`, the rated torques) is a metric too, on this
+    convention's errors; the trace then needs dq and dq_law as well.
     """
     if not isinstance(spec, ScenarioSpec):
         raise TypeError(f"scenario_metrics takes a ScenarioSpec (config.scenario_spec), got {type(spec).__name__}")
@@ -59,18 +63,21 @@ def scenario_metrics(trace, spec: ScenarioSpec, dt: float, convention: str = "ra
             out["ess"] = np.mean(np.abs(np.asarray(e)[..., k1 - ss:k1, :]), axis=-2)
     if spec.has_disturbance:
         out.update(metrics.disturbance_metrics(e, dt, float(spec.dist_t1), spec.metric_cycle()))
+    if law_w is not None:
+        out["J_e"] = objectives.law_objective(trace, dt, law_w._replace(errors=convention),
+                                              1.0 if u_scale is None else u_scale)[0]
     out = metrics.to_numpy(out)
     out["diverged"] = np.asarray(trace.diverged)
     return out
 
 
-def both_conventions(trace, spec: ScenarioSpec, dt: float) -> dict:
+def both_conventions(trace, spec: ScenarioSpec, dt: float, law_w=None, u_scale=None) -> dict:
     """{"paper": scenario_metrics(..., "paper"), "raw": scenario_metrics(..., "raw")}."""
-    return {c: scenario_metrics(trace, spec, dt, c) for c in CONVENTIONS}
+    return {c: scenario_metrics(trace, spec, dt, c, law_w, u_scale) for c in CONVENTIONS}
 
 
 UNITS = {"rise_time": "s", "settling_time": "s", "overshoot": "%", "ess": "deg", "M_p": "deg",
-         "M_pp": "deg", "M_a": "deg", "iae": "deg s", "ise": "deg^2 s", "chattering": "Nm/step"}
+         "M_pp": "deg", "M_a": "deg", "iae": "deg s", "ise": "deg^2 s", "chattering": "Nm/step", "J_e": "1"}
 _DEG = {"ess": 1, "M_p": 1, "M_pp": 1, "M_a": 1, "iae": 1, "ise": 2}
 
 
@@ -109,7 +116,7 @@ def _inf_legend(m: dict, keys) -> list:
 TABLE1 = (("rise_time", "t_r [s]"), ("settling_time", "t_s [s]"), ("overshoot", "overshoot [%]"),
           ("ess", "e_ss [deg]"))
 TABLE2 = (("M_p", "M_p [deg]"), ("M_pp", "M_p-p [deg]"), ("M_a", "M_a [deg]"))
-EXTRA = (("iae", "IAE [deg s]"), ("chattering", "chattering [Nm/step]"))
+EXTRA = (("iae", "IAE [deg s]"), ("chattering", "chattering [Nm/step]"), ("J_e", "J_e [1]"))
 
 
 def format_compare_table(per_ctrl: dict, convention: str = "raw") -> str:

@@ -57,6 +57,11 @@ class LawWeights(NamedTuple):
 ERROR_CONVENTIONS = ("paper", "raw")
 
 
+def law_weights(table: dict) -> LawWeights:
+    """LawWeights from a [tune.law_weights] config table (numbers as floats, errors as str)."""
+    return LawWeights(**{k: (str(v) if k == "errors" else float(v)) for k, v in table.items()})
+
+
 def check_errors(w: LawWeights) -> None:
     if w.errors not in ERROR_CONVENTIONS:
         raise ValueError(f"law_weights.errors must be one of {ERROR_CONVENTIONS}, got {w.errors!r}")

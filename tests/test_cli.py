@@ -24,9 +24,11 @@ def test_simulate_default_writes_plot_and_metrics(tmp_path, capsys):
     prov = js["provenance"]
     assert prov["controller"] == "pid" and prov["gains"] == "config [gains.pid]" and prov["scenario"] == "square"
     assert prov["joint_names"][5] == "elfin_joint6" and prov["plant_backend"] in ("mjx", "fused")
-    assert js["units"]["ess"] == "deg" and "chattering" in js["units"]
+    assert js["units"]["ess"] == "deg" and "chattering" in js["units"] and js["units"]["J_e"] == "1"
+    assert out.count(" J_e [1]") == 2  # the tuner's objective in both tables
     for conv in ("paper", "raw"):
         assert len(js[conv]["rise_time"]) == 6 and not m[conv]["diverged"]
+        assert len(js[conv]["J_e"]) == 6 and np.all(np.asarray(m[conv]["J_e"]) > 0)
         assert np.all(np.asarray(m[conv]["rise_time"]) < 0.5)  # every joint reached 90% of the 15 deg step
 
 
@@ -75,6 +77,7 @@ def test_compare_all_four_track_the_square_wave(tmp_path, capsys):
         for name, m in per[conv].items():
             assert not m["diverged"], name
             assert np.all(np.isfinite(m["rise_time"])), name  # every joint reached 90% of the step
+            assert np.all(np.isfinite(m["J_e"])) and np.all(m["J_e"] > 0), name
         assert np.mean(per[conv]["drsmc"]["ess"]) < np.mean(per[conv]["pid"]["ess"])
     assert (tmp_path / "compare_square_default.png").is_file()
     js = json.loads((tmp_path / "compare_square_default.json").read_text())

@@ -178,7 +178,10 @@ def test_convention_names_and_missing_fields_are_refused(rng):
     with pytest.raises(ValueError, match="unknown error convention"):
         evaluate.format_joint_table(m, [f"j{i}" for i in range(6)], "both")
     # tables say which convention they show; no header runs into the next
-    m = evaluate.scenario_metrics(tr, SQUARE.replace(dist_tq_frac=0.25, dist_t1=0.5), DT)
+    from drsmc_jax import config as cfglib, objectives
+    law_w = objectives.law_weights(cfglib.load_config()["tune"]["law_weights"])
+    m = evaluate.scenario_metrics(tr._replace(dq=np.gradient(q, DT, axis=0)), SQUARE.replace(dist_tq_frac=0.25,
+                                  dist_t1=0.5), DT, law_w=law_w, u_scale=np.full(6, 10.0))
     txt = evaluate.format_joint_table(m, [f"elfin_joint{i + 1}" for i in range(6)], "raw")
     assert txt.splitlines()[0] == evaluate.CONVENTION_TITLES["raw"] == "errors: raw (q_d - true q)"
     head = txt.splitlines()[1]

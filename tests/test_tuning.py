@@ -90,6 +90,11 @@ def test_law_objective_and_in_scan_reducer_match_eqs26_27(arm, cfg):
             np.testing.assert_allclose(Jr[b], want, rtol=1e-9)
         assert not np.any(np.asarray(div)) and np.all(np.asarray(parts["J4"]) > 0)
         Js[conv] = np.asarray(Jr)
+        # train.simulate's J_e column: the same objective on the table's own error convention
+        from drsmc_jax import evaluate
+        m = evaluate.scenario_metrics(tr, cfglib.scenario_spec(cfg, "sine"), DT, conv,
+                                      w._replace(errors="raw" if conv == "paper" else "paper"), arm.rated_torque)
+        np.testing.assert_allclose(m["J_e"], Js[conv], rtol=1e-9)
     # the conventions really differ (the TD's lag behind the raw step counts only in "raw")
     assert np.max(np.abs(Js["paper"] / Js["raw"] - 1)) > 0.05
 

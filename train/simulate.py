@@ -44,7 +44,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from drsmc_jax import config as cfglib  # noqa: E402
-from drsmc_jax import controllers, evaluate, io_util, metrics, plots  # noqa: E402
+from drsmc_jax import controllers, evaluate, io_util, metrics, objectives, plots  # noqa: E402
 from drsmc_jax.gains import GainsError, file_controller, load_gains  # noqa: E402
 from drsmc_jax.controllers.base import combine  # noqa: E402
 from drsmc_jax.loop import make_rollout  # noqa: E402
@@ -93,6 +93,14 @@ def _provenance(run: dict, arm, controller, gains) -> dict:
             "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
 
 
+def _law_weights(cfg):
+    """The tuner's J_e weights ([tune.law_weights]); each table scores J_e on its own errors."""
+    try:
+        return objectives.law_weights(cfg["tune"]["law_weights"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise cfglib.ConfigError(f"config [tune.law_weights]: {exc}") from exc
+
+
 def _plot_marks(cfg, scenario: str, arm) -> dict:
     """What the plots mark: torque limits, a step's 2 % band [deg], the disturbance onset [s]."""
     sc = cfglib.scenario_spec(cfg, scenario)
@@ -125,14 +133,15 @@ def compare(cfg, arm, scenario_name: str, *, out, gains_dir=None, seed: int = 0,
         params.append(load_gains(f, c, arm) if found else cfglib.default_gains(cfg, c, arm.nj, arm))
         sources[c.name] = str(f) if found else f"config [gains.{c.name}]"
     run = make_rollout(arm, combine(ctrls), horizon, sensor=sensor,
-                       record=("q", "q_ref", "q_meas", "q_law", "tau", "tau_cmd"))
+                       record=("q", "dq", "q_ref", "q_meas", "q_law", "dq_law", "tau", "tau_cmd"))
     run = jax.jit(jax.vmap(run, in_axes=((0, None), None)))
     t0 = time.perf_counter()
     tr = jax.block_until_ready(run((jax.numpy.arange(len(ctrls)), tuple(params)), scenario))
     wall = time.perf_counter() - t0
     sc_cfg = cfglib.scenario_spec(cfg, scenario_name)
     traces = {n: _member(tr, i) for i, n in enumerate(names)}
-    per = {c: {n: evaluate.scenario_metrics(traces[n], sc_cfg, arm.dt, c) for n in names}
+    law_w, rated = _law_weights(cfg), np.asarray(arm.rated_torque)
+    per = {c: {n: evaluate.scenario_metrics(traces[n], sc_cfg, arm.dt, c, law_w, rated) for n in names}
            for c in evaluate.CONVENTIONS}
     print(f"compare on '{scenario_name}' ({horizon} steps, {len(names)} controllers in one batched rollout, "
           f"{wall:.1f}s incl. compile; means over {arm.nj} joints)")
@@ -170,6 +179,7 @@ def main(argv=None) -> dict:
         arm = cfglib.arm_from_config(cfg)
         scenario, horizon = cfglib.scenario_from_config(cfg, args.scenario, arm, jax.random.PRNGKey(args.seed))
         sensor = cfglib.sensor_from_config(cfg)
+        law_w = _law_weights(cfg)
         if args.compare:
             return compare(cfg, arm, args.scenario, out=args.out, gains_dir=args.gains_dir, seed=args.seed,
                            config_file=args.config, overrides=args.set)
@@ -182,7 +192,8 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     trace = jax.block_until_ready(run(params, scenario))
     wall = time.perf_counter() - t0
-    m = evaluate.both_conventions(trace, cfglib.scenario_spec(cfg, args.scenario), arm.dt)
+    m = evaluate.both_conventions(trace, cfglib.scenario_spec(cfg, args.scenario), arm.dt, law_w,
+                                  np.asarray(arm.rated_torque))
     print(f"{args.controller} on '{args.scenario}' ({horizon} steps, {wall:.1f}s incl. compile)"
           f"{'  DIVERGED' if m['raw']['diverged'] else ''}")
     print("\n\n".join(evaluate.format_joint_table(m[c], arm.joint_names, c) for c in evaluate.CONVENTIONS))

@@ -123,8 +123,7 @@ def settings_from_config(cfg: dict) -> TuneSettings:
             refine_scenarios=int(t["refine_scenarios"]), refine_td_eps=float(t["refine_td_eps"]),
             refine_phi_min=float(t["refine_phi_min"]), eval_chunk=int(t["eval_chunk"]), train=train,
             eso_w=objectives.ESOWeights(**{k: float(v) for k, v in t["eso_weights"].items()}),
-            law_w=objectives.LawWeights(**{k: (str(v) if k == "errors" else float(v))
-                                           for k, v in t["law_weights"].items()}),
+            law_w=objectives.law_weights(t["law_weights"]),
             unroll=int(t["unroll"]), loop=str(t["loop"]), bl_gain_max=float(t["bl_gain_max"]),
             eso_dist_bw_min=tuple((str(k), float(v)) for k, v in t["eso_dist_bw_min"].items()),
             optimizer=str(t["optimizer"]), cma_std=float(t["cma_std"]),
