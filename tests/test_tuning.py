@@ -91,6 +91,7 @@ def test_law_objective_and_in_scan_reducer_match_eqs26_27(arm, cfg):
         assert not np.any(np.asarray(div)) and np.all(np.asarray(parts["J4"]) > 0)
         Js[conv] = np.asarray(Jr)
         # train.simulate's J_e column: the same objective on the table's own error convention
+        # (given weights of the other convention, which the table's must override)
         from drsmc_jax import evaluate
         m = evaluate.scenario_metrics(tr, cfglib.scenario_spec(cfg, "sine"), DT, conv,
                                       w._replace(errors="raw" if conv == "paper" else "paper"), arm.rated_torque)

@@ -93,14 +93,6 @@ def _provenance(run: dict, arm, controller, gains) -> dict:
             "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
 
 
-def _law_weights(cfg):
-    """The tuner's J_e weights ([tune.law_weights]); each table scores J_e on its own errors."""
-    try:
-        return objectives.law_weights(cfg["tune"]["law_weights"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise cfglib.ConfigError(f"config [tune.law_weights]: {exc}") from exc
-
-
 def _plot_marks(cfg, scenario: str, arm) -> dict:
     """What the plots mark: torque limits, a step's 2 % band [deg], the disturbance onset [s]."""
     sc = cfglib.scenario_spec(cfg, scenario)
@@ -140,7 +132,8 @@ def compare(cfg, arm, scenario_name: str, *, out, gains_dir=None, seed: int = 0,
     wall = time.perf_counter() - t0
     sc_cfg = cfglib.scenario_spec(cfg, scenario_name)
     traces = {n: _member(tr, i) for i, n in enumerate(names)}
-    law_w, rated = _law_weights(cfg), np.asarray(arm.rated_torque)
+    # the tuner's J_e weights (load_config checked their types); each table scores its own errors
+    law_w, rated = objectives.law_weights(cfg["tune"]["law_weights"]), np.asarray(arm.rated_torque)
     per = {c: {n: evaluate.scenario_metrics(traces[n], sc_cfg, arm.dt, c, law_w, rated) for n in names}
            for c in evaluate.CONVENTIONS}
     print(f"compare on '{scenario_name}' ({horizon} steps, {len(names)} controllers in one batched rollout, "
@@ -179,7 +172,6 @@ def main(argv=None) -> dict:
         arm = cfglib.arm_from_config(cfg)
         scenario, horizon = cfglib.scenario_from_config(cfg, args.scenario, arm, jax.random.PRNGKey(args.seed))
         sensor = cfglib.sensor_from_config(cfg)
-        law_w = _law_weights(cfg)
         if args.compare:
             return compare(cfg, arm, args.scenario, out=args.out, gains_dir=args.gains_dir, seed=args.seed,
                            config_file=args.config, overrides=args.set)
@@ -192,8 +184,8 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     trace = jax.block_until_ready(run(params, scenario))
     wall = time.perf_counter() - t0
-    m = evaluate.both_conventions(trace, cfglib.scenario_spec(cfg, args.scenario), arm.dt, law_w,
-                                  np.asarray(arm.rated_torque))
+    m = evaluate.both_conventions(trace, cfglib.scenario_spec(cfg, args.scenario), arm.dt,
+                                  objectives.law_weights(cfg["tune"]["law_weights"]), np.asarray(arm.rated_torque))
     print(f"{args.controller} on '{args.scenario}' ({horizon} steps, {wall:.1f}s incl. compile)"
           f"{'  DIVERGED' if m['raw']['diverged'] else ''}")
     print("\n\n".join(evaluate.format_joint_table(m[c], arm.joint_names, c) for c in evaluate.CONVENTIONS))
