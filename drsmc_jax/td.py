@@ -19,20 +19,25 @@ from drsmc_jax import scalarize
 def fhan(x1, x2, r, h, eps: float = 0.0):
     """Eq. 6. x1: position error, x2: c * velocity, r: tracking gain r0, h: speed factor h0."""
     d = r * h * h
-    if eps > 0:
-        w = eps * d
-        sgn = lambda x: jnp.tanh(x / w)
-        absf = lambda x: jnp.sqrt(x * x + w * w)
-    else:
-        sgn, absf = jnp.sign, jnp.abs
     a0 = h * x2
     y = x1 + a0
-    a1 = jnp.sqrt(d * (d + 8.0 * absf(y)))
-    a2 = a0 + sgn(y) * (a1 - d) / 2.0
-    s1 = (sgn(y + d) - sgn(y - d)) / 2.0
-    a = (a0 + y - a2) * s1 + a2
-    s2 = (sgn(a + d) - sgn(a - d)) / 2.0
-    return -r * (a / d - sgn(a)) * s2 - r * sgn(a)
+    if eps > 0:
+        w = eps * d
+        sgn = lambda x: jnp.tanh(x / w)  # noqa: E731
+        absf = lambda x: jnp.sqrt(x * x + w * w)  # noqa: E731
+        a1 = jnp.sqrt(d * (d + 8.0 * absf(y)))
+        a2 = a0 + sgn(y) * (a1 - d) / 2.0
+        s1 = (sgn(y + d) - sgn(y - d)) / 2.0
+        a = (a0 + y - a2) * s1 + a2
+        s2 = (sgn(a + d) - sgn(a - d)) / 2.0
+        return -r * (a / d - sgn(a)) * s2 - r * sgn(a)
+    # Eq. 6 as two selects: its s1, s2 are 1 inside |y| < d, |a| < d and 0 outside, and on
+    # the lines |y| = d, |a| = d (where they are 1/2) both branches give the same value
+    # (a1 = 3d there), so this is the same function with 2 sign() calls instead of 6
+    # (Eq. 6 verbatim is tests/refs.fhan; the GPU kernel's step loop is shorter this way)
+    a1 = jnp.sqrt(d * (d + 8.0 * jnp.abs(y)))
+    a = jnp.where(jnp.abs(y) < d, a0 + y, a0 + jnp.sign(y) * (a1 - d) / 2.0)
+    return jnp.where(jnp.abs(a) < d, -r * (a / d), -r * jnp.sign(a))
 
 
 class TDParams(NamedTuple):
@@ -66,8 +71,9 @@ def td_update(p: TDParams, s: TDState, q_d, h: float, eps: float = 0.0) -> TDSta
 
 
 # The fused GPU kernel pairs the two stages' fhan calls into one piece of code
-# (scalarize.sharing). Off: offline (sm_90) it shrinks the DRSMC step loop 78 -> 73 KiB but
-# adds 5 % issued instructions and spills; unmeasured on a GPU (tools/fused_check.py --share).
+# (scalarize.sharing). Off: with fhan as two selects it no longer shrinks the kernel (offline
+# sm_90, DRSMC's step loop 4,447 -> 4,448 instructions, 69 -> 70 KiB, the same issue estimate;
+# BENCHMARKS.md); unmeasured on a GPU (tools/fused_check.py --share).
 SHARE_FHAN = False
 
 
