@@ -111,6 +111,12 @@ def _mm(A, B):
     return tuple(tuple(_dot(row, col) for col in cols) for row in A)
 
 
+def _sym(entry) -> tuple:
+    """A symmetric 3x3 from entry(r, k) for r <= k (each off-diagonal computed once)."""
+    e = {(r, k): entry(r, k) for r in range(3) for k in range(r, 3)}
+    return tuple(tuple(e[min(r, k), max(r, k)] for k in range(3)) for r in range(3))
+
+
 def _const(a) -> tuple:
     a = np.asarray(a, float)
     return tuple(_const(x) for x in a) if a.ndim else float(a)
@@ -133,14 +139,53 @@ def make_dynamics(m: mujoco.MjModel, stacked: bool = True):
     if why:
         raise ValueError(f"chain dynamics: {why}")
     nb, nv = m.nbody, m.nv
-    joint_of = {int(b): j for j, b in enumerate(m.jnt_bodyid)}
-    drive = {}  # body -> the last joint that moves it
-    for i in range(1, nb):
-        js = [j for b, j in joint_of.items() if b <= i]
-        if js and m.body_mass[i] > 0:
-            drive[i] = max(js)
-    body_R = [_const(_quat_mat(m.body_quat[i])) for i in range(nb)]
-    inert_R = [_const(_quat_mat(m.body_iquat[i])) for i in range(nb)]
+    jbody = [int(b) for b in m.jnt_bodyid]
+    body_R = [_quat_mat(m.body_quat[i]) for i in range(nb)]
+    inert_R = [_quat_mat(m.body_iquat[i]) for i in range(nb)]
+    # frame_in[j]: body jbody[j]'s frame (before its joint turns) in the frame of the previous
+    # joint's body (after it turns), or the world's, through any jointless bodies between:
+    # constants, so each joint costs one frame update at run time
+    frame_in, prev = [], 0
+    for b in jbody:
+        P, Q = np.zeros(3), np.eye(3)
+        for i in range(prev + 1, b + 1):
+            P, Q = P + Q @ m.body_pos[i], Q @ body_R[i]
+        frame_in.append((_const(P), _const(Q)))
+        prev = b
+    # group[j]: the bodies with mass that joint j moves rigidly (its own body and the jointless
+    # ones after it, up to the next joint's body), each as (body, position, rotation) in joint
+    # j's body frame; they enter the dynamics as one composite body
+    group = []
+    for j, b in enumerate(jbody):
+        end = jbody[j + 1] if j + 1 < nv else nb
+        P, Q, members = np.zeros(3), np.eye(3), []
+        for i in range(b, end):
+            if i > b:
+                P, Q = P + Q @ m.body_pos[i], Q @ body_R[i]
+            if m.body_mass[i] > 0:
+                members.append((i, P.copy(), Q.copy(), Q @ inert_R[i]))
+        group.append(members)
+
+    def composite(j, mass, inertia, ipos):
+        """Joint j's bodies as one: mass, centre of mass and inertia about it, in joint j's body
+        frame (numbers for the model's own parameters, traced values for `body`)."""
+        parts = []
+        for i, P, Q, Qi in group[j]:
+            Qc = _const(Qi)
+            c = _vadd(_const(P), _mv(_const(Q), tuple(ipos[i])))
+            # Qi diag(I) Qi^T, symmetric
+            I_c = _sym(lambda r, k: _sum(_mul(_mul(Qc[r][n], Qc[k][n]), inertia[i][n]) for n in range(3)))
+            parts.append((mass[i], c, I_c))
+        if len(parts) == 1:
+            return parts[0]
+        M = _sum(p[0] for p in parts)
+        c = tuple(_sum(_mul(p[0], p[1][r]) for p in parts) / M for r in range(3))
+        I_c = ((0.0,) * 3,) * 3
+        for mi, ci, Ii in parts:  # parallel axes to the composite's centre of mass
+            d = _vsub(ci, c)
+            dd = _dot(d, d)
+            I_c = _sym(lambda r, k: _add(_add(I_c[r][k], Ii[r][k]), _mul(mi, _sub(dd if r == k else 0.0, _mul(d[r], d[k])))))
+        return M, c, I_c
     armature = [float(x) for x in m.dof_armature]
     gravity = _const(m.opt.gravity)
     qpos0 = [float(x) for x in m.qpos0]
@@ -169,32 +214,31 @@ def make_dynamics(m: mujoco.MjModel, stacked: bool = True):
             mass = [bm[i] for i in range(nb)]
             inertia = [[bi[i, k] for k in range(3)] for i in range(nb)]
             ipos = [[bp[i, k] for k in range(3)] for i in range(nb)]
-        # kinematics
+        # kinematics, joint bodies only (the frames between them are folded constants)
         R, x = _const(np.eye(3)), (0.0, 0.0, 0.0)
-        axis, anchor, com, Ic = [None] * nv, [None] * nv, {}, {}
-        for i in range(1, nb):
-            x = _vadd(x, _mv(R, _const(m.body_pos[i])))
-            R = _mm(R, body_R[i])
-            j = joint_of.get(i)
-            if j is not None:
-                jp = _const(m.jnt_pos[j])
-                anchor[j] = _vadd(x, _mv(R, jp))
-                axis[j] = _mv(R, _const(m.jnt_axis[j]))
-                R = _mm(R, rot(m.jnt_axis[j], _sub(qs[j], qpos0[j])))
-                x = _vsub(anchor[j], _mv(R, jp))
-            if i in drive:
-                com[i] = _vadd(x, _mv(R, tuple(ipos[i])))
-                Ri = _mm(R, inert_R[i])
-                RiD = tuple(tuple(_mul(Ri[r][k], inertia[i][k]) for k in range(3)) for r in range(3))
-                Ic[i] = _mm(RiD, tuple(zip(*Ri)))
+        axis, anchor, com, Ic, Mj = [None] * nv, [None] * nv, {}, {}, {}
+        for j in range(nv):
+            P, Q = frame_in[j]
+            x = _vadd(x, _mv(R, P))
+            R = _mm(R, Q)
+            jp = _const(m.jnt_pos[j])
+            anchor[j] = _vadd(x, _mv(R, jp))
+            axis[j] = _mv(R, _const(m.jnt_axis[j]))
+            R = _mm(R, rot(m.jnt_axis[j], _sub(qs[j], qpos0[j])))
+            x = _vsub(anchor[j], _mv(R, jp))
+            if group[j]:
+                M, c, I_c = composite(j, mass, inertia, ipos)
+                Mj[j] = M
+                com[j] = _vadd(x, _mv(R, c))
+                RI = _mm(R, I_c)  # R I_c R^T, symmetric: six dot products
+                Ic[j] = _sym(lambda r, k: _dot(RI[r], R[k]))
         # joint motion axes S_j = (a_j, p_j x a_j)
         S = [(axis[j], _cross(anchor[j], axis[j])) for j in range(nv)]
 
-        def inertia_about_origin(i):  # (mass, first moment h = m c, I_O = I_c + m ([c]^2 E - c c^T))
-            c, mi = com[i], mass[i]
+        def inertia_about_origin(j):  # (mass, first moment h = m c, I_O = I_c + m ([c]^2 E - c c^T))
+            c, mi = com[j], Mj[j]
             cc = _dot(c, c)
-            I_O = tuple(tuple(_add(Ic[i][r][k], _mul(mi, _sub(cc if r == k else 0.0, _mul(c[r], c[k]))))
-                              for k in range(3)) for r in range(3))
+            I_O = _sym(lambda r, k: _add(Ic[j][r][k], _mul(mi, _sub(cc if r == k else 0.0, _mul(c[r], c[k])))))
             return mi, _vscale(mi, c), I_O
 
         def apply_inertia(M, h, I_O, v):  # spatial inertia times motion (w, v0)
@@ -222,19 +266,19 @@ def make_dynamics(m: mujoco.MjModel, stacked: bool = True):
             v = add6(v, vj)
             a = add6(a, cross_m(v, vj))
             vel[j], acc[j] = v, a
-        inert = {i: inertia_about_origin(i) for i in drive}
+        inert = {j: inertia_about_origin(j) for j in range(nv) if group[j]}
         body_force = {}
-        for i, j in drive.items():
-            M, h, I_O = inert[i]
-            body_force[i] = add6(apply_inertia(M, h, I_O, acc[j]),
+        for j in inert:
+            M, h, I_O = inert[j]
+            body_force[j] = add6(apply_inertia(M, h, I_O, acc[j]),
                                  cross_f(vel[j], apply_inertia(M, h, I_O, vel[j])))
         # backward pass: forces and composite inertias of everything beyond joint j
         bias, D = [0.0] * nv, [[0.0] * nv for _ in range(nv)]
         F, comp = zero, (0.0, (0.0,) * 3, ((0.0,) * 3,) * 3)
         for j in reversed(range(nv)):
-            for i in (b for b, dj in drive.items() if dj == j):
-                F = add6(F, body_force[i])
-                M, h, I_O = inert[i]
+            if j in inert:
+                F = add6(F, body_force[j])
+                M, h, I_O = inert[j]
                 comp = (_add(comp[0], M), _vadd(comp[1], h),
                         tuple(_vadd(comp[2][r], I_O[r]) for r in range(3)))
             bias[j] = proj(S[j], F)

@@ -185,6 +185,26 @@ BRANCHED_MJCF = """<mujoco><worldbody>
     <body pos="0 1 0"><joint type="hinge"/><geom size=".1" mass="1"/></body>
   </body></worldbody></mujoco>"""
 
+# a serial chain whose joints move more than one body: a massive base fixed to the world,
+# a jointless body between two joints, two at the tip; tilted axes, an offset anchor,
+# inertia frames off the body frames
+JOINTLESS_MJCF = """<mujoco><option gravity="0.3 -0.2 -9.81"/><worldbody>
+  <body pos="0 0 .1"><geom size=".1" mass="3"/>
+  <body pos=".1 0 .2" quat=".9 .1 .3 .2"><joint type="hinge" axis="0 0 1"/>
+    <inertial pos=".02 .01 .05" quat=".7 .1 .6 .3" mass="2" diaginertia=".03 .02 .01"/>
+    <body pos="0 .1 .3" quat=".8 .5 .1 .2">
+      <inertial pos=".03 -.02 .01" mass="1.5" diaginertia=".02 .015 .01"/>
+      <body pos=".2 0 .1"><joint type="hinge" axis=".3 1 .2" pos=".05 0 .02"/>
+        <inertial pos=".1 .02 0" quat=".6 .4 .5 .48" mass="1.2" diaginertia=".012 .01 .004"/>
+        <body pos=".3 .1 0"><joint type="hinge" axis="1 0 0"/>
+          <inertial pos=".05 0 .01" mass=".8" diaginertia=".004 .003 .002"/>
+          <body pos=".1 0 0" quat=".5 .5 .5 .5"><inertial pos="0 .02 .03" mass=".4" diaginertia=".001 .002 .0015"/>
+            <body pos="0 .05 .05"><inertial pos=".01 0 0" quat=".9 0 .4 .1" mass=".3" diaginertia=".002 .001 .001"/></body>
+          </body>
+        </body>
+      </body>
+    </body>
+  </body></body></worldbody></mujoco>"""
 
 # ---------------------------------------------------------------- test-only helpers
 # the paper's presets and Eq. 28 on its own, and MuJoCo's C engine stepped the way the

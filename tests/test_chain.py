@@ -29,6 +29,32 @@ def test_chain_matches_mujoco_c_mass_matrix_and_bias(arm, rng, which):
         np.testing.assert_allclose(b[i], d.qfrc_bias, rtol=0, atol=1e-11)
 
 
+def test_chain_folds_jointless_bodies_like_mujoco_c(rng):
+    """Joints that move several bodies (folded into one composite each), a massive base, tilted
+    axes and an offset anchor: against the C engine with the model's own inertial parameters
+    (folded at trace time) and with other ones passed in (`body`, computed at run time)."""
+    m = mujoco.MjModel.from_xml_string(refs.JOINTLESS_MJCF)
+    assert chain.supported(m) is None and m.nbody == 8 and m.nv == 3
+    f = chain.make_dynamics(m)
+    q, dq = rng.uniform(-3, 3, (6, m.nv)), rng.uniform(-4, 4, (6, m.nv))
+    m2 = mujoco.MjModel.from_xml_string(refs.JOINTLESS_MJCF)
+    m2.body_mass[:] *= rng.uniform(0.7, 1.3, m.nbody)
+    m2.body_inertia[:] *= rng.uniform(0.7, 1.3, (m.nbody, 3))
+    m2.body_ipos[:] += rng.uniform(-0.02, 0.02, (m.nbody, 3))
+    body = (m2.body_mass.copy(), m2.body_inertia.copy(), m2.body_ipos.copy())
+    for model, run in ((m, jax.jit(jax.vmap(f))),
+                       (m2, jax.jit(jax.vmap(lambda q, dq, b: f(q, dq, b), in_axes=(0, 0, None))))):
+        D, b = map(np.asarray, run(q, dq) if model is m else run(q, dq, body))
+        d = mujoco.MjData(model)
+        for i in range(len(q)):
+            d.qpos[:], d.qvel[:] = q[i], dq[i]
+            mujoco.mj_forward(model, d)
+            M = np.zeros((m.nv, m.nv))
+            mujoco.mj_fullM(model, d, M)
+            np.testing.assert_allclose(D[i], M, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(b[i], d.qfrc_bias, rtol=0, atol=1e-11)
+
+
 def test_chain_derivatives_match_mjx(arm, rng):
     f_c = make_nominal(arm, method="chain").dynamics
     f_m = make_nominal(arm, method="mjx").dynamics
