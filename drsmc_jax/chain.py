@@ -142,6 +142,9 @@ def make_dynamics(m: mujoco.MjModel, stacked: bool = True):
     jbody = [int(b) for b in m.jnt_bodyid]
     body_R = [_quat_mat(m.body_quat[i]) for i in range(nb)]
     inert_R = [_quat_mat(m.body_iquat[i]) for i in range(nb)]
+    def child(P, Q, i):  # body i's frame from its parent's (P, Q): position and rotation
+        return P + Q @ m.body_pos[i], Q @ body_R[i]
+
     # frame_in[j]: body jbody[j]'s frame (before its joint turns) in the frame of the previous
     # joint's body (after it turns), or the world's, through any jointless bodies between:
     # constants, so each joint costs one frame update at run time
@@ -149,7 +152,7 @@ def make_dynamics(m: mujoco.MjModel, stacked: bool = True):
     for b in jbody:
         P, Q = np.zeros(3), np.eye(3)
         for i in range(prev + 1, b + 1):
-            P, Q = P + Q @ m.body_pos[i], Q @ body_R[i]
+            P, Q = child(P, Q, i)
         frame_in.append((_const(P), _const(Q)))
         prev = b
     # group[j]: the bodies with mass that joint j moves rigidly (its own body and the jointless
@@ -161,7 +164,7 @@ def make_dynamics(m: mujoco.MjModel, stacked: bool = True):
         P, Q, members = np.zeros(3), np.eye(3), []
         for i in range(b, end):
             if i > b:
-                P, Q = P + Q @ m.body_pos[i], Q @ body_R[i]
+                P, Q = child(P, Q, i)
             if m.body_mass[i] > 0:
                 members.append((i, P.copy(), Q.copy(), Q @ inert_R[i]))
         group.append(members)

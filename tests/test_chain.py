@@ -18,9 +18,14 @@ def test_chain_matches_mujoco_c_mass_matrix_and_bias(arm, rng, which):
     dyn = jax.jit(jax.vmap(chain.make_dynamics(m)))
     q = rng.uniform(-3, 3, (16, m.nv))
     dq = rng.uniform(-4, 4, (16, m.nv))
-    D, b = map(np.asarray, dyn(q, dq))
+    _assert_matches_c(m, q, dq, *dyn(q, dq))
+
+
+def _assert_matches_c(m, q, dq, D, b):
+    """D and the bias at each (q, dq) row equal MuJoCo C's qM and qfrc_bias for `m`."""
+    D, b = np.asarray(D), np.asarray(b)
     d = mujoco.MjData(m)
-    for i in range(16):
+    for i in range(len(q)):
         d.qpos[:], d.qvel[:] = q[i], dq[i]
         mujoco.mj_forward(m, d)
         M = np.zeros((m.nv, m.nv))
@@ -42,17 +47,8 @@ def test_chain_folds_jointless_bodies_like_mujoco_c(rng):
     m2.body_inertia[:] *= rng.uniform(0.7, 1.3, (m.nbody, 3))
     m2.body_ipos[:] += rng.uniform(-0.02, 0.02, (m.nbody, 3))
     body = (m2.body_mass.copy(), m2.body_inertia.copy(), m2.body_ipos.copy())
-    for model, run in ((m, jax.jit(jax.vmap(f))),
-                       (m2, jax.jit(jax.vmap(lambda q, dq, b: f(q, dq, b), in_axes=(0, 0, None))))):
-        D, b = map(np.asarray, run(q, dq) if model is m else run(q, dq, body))
-        d = mujoco.MjData(model)
-        for i in range(len(q)):
-            d.qpos[:], d.qvel[:] = q[i], dq[i]
-            mujoco.mj_forward(model, d)
-            M = np.zeros((m.nv, m.nv))
-            mujoco.mj_fullM(model, d, M)
-            np.testing.assert_allclose(D[i], M, rtol=0, atol=1e-12)
-            np.testing.assert_allclose(b[i], d.qfrc_bias, rtol=0, atol=1e-11)
+    _assert_matches_c(m, q, dq, *jax.jit(jax.vmap(f))(q, dq))
+    _assert_matches_c(m2, q, dq, *jax.jit(jax.vmap(f, in_axes=(0, 0, None)))(q, dq, body))
 
 
 def test_chain_derivatives_match_mjx(arm, rng):
