@@ -62,7 +62,9 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
     warp, below 16384 rollouts, so a small batch still spreads over the multiprocessors;
     else 128 on 4 warps). `hw_math` (True, False or "auto"; default HW_MATH) picks the
     kernel's sines (HW_MATH below); `share_calls` (True, False or "auto"; default SHARE_CALLS)
-    whether the kernel pairs the calls of a shareable function (scalarize.sharing)."""
+    whether the kernel pairs the calls of a shareable function (scalarize.sharing), and how
+    (PAIR below; or name it: "lanes", "loop"). Paired on lanes, a program runs half the
+    rollouts (default 16 on one warp), each on two threads."""
     mode = resolve_mode(mode)
     kernel = mode in ("pallas", "interpret")
     B = jax.tree_util.tree_leaves(carry)[0].shape[0]
@@ -88,11 +90,15 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
         v = default if given is None else given
         return B < SMALL_BATCH if v == "auto" else bool(v)
     own = _HW_MATH if mode == "pallas" and setting(hw_math, HW_MATH) else {}
-    share = setting(share_calls, SHARE_CALLS)
+    how = share_calls if share_calls in PAIRS else PAIR
+    if how not in PAIRS:
+        raise ValueError(f"fused.PAIR must be one of {PAIRS}, got {how!r}")
+    pair = how if kernel and (share_calls in PAIRS or setting(share_calls, SHARE_CALLS)) else False
+    lanes = 2 if pair == "lanes" else 1
 
     def one_step(fixed_objs, c_vecs, x_vecs, k, batch_shape):
         kk = scalarize.pack([k], ())
-        with scalarize.contracting(fma), scalarize.intrinsics(own), scalarize.sharing(kernel and share):
+        with scalarize.contracting(fma), scalarize.intrinsics(own), scalarize.sharing(pair):
             outs = scalarize.evaluate(closed.jaxpr, closed.consts,
                                       fixed_objs + _objs(c_vecs, c_kinds) + _objs(x_vecs, x_kinds) + [kk])
         vecs = []
@@ -112,9 +118,9 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
 
         c_vecs, ys = jax.lax.scan(scan_body, c0, (x_leaves, jnp.arange(length, dtype=k_dtype)))
     else:
-        blk = block or (32 if B < SMALL_BATCH else 128)
+        blk = block or (32 if B < SMALL_BATCH else 128) // lanes
         c_vecs, ys = _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds, length,
-                                  one_step, blk, num_warps or max(1, blk // 32), mode == "interpret")
+                                  one_step, blk, num_warps or max(1, lanes * blk // 32), mode == "interpret")
     carry = jax.tree_util.tree_unflatten(carry_tree, _leaves(c_vecs, c_kinds, B))
     return carry, (jax.tree_util.tree_unflatten(y_tree, ys) if y_kinds else shapes_out[1])
 
@@ -177,6 +183,20 @@ _HW_MATH = {"sin": _ptx_unary("sin.approx.f32"), "cos": _ptx_unary("cos.approx.f
 # multiprocessor runs the step and its time grows with the code's size (BENCHMARKS.md); on a
 # full GPU the executed instructions count more. Not yet timed on a device.
 SHARE_CALLS = "auto"
+# How: "lanes", the two calls at once on two threads (each (..., 2) vector holds call a's
+# value and call b's, one a thread; the rest of the step runs on both threads of the
+# rollout alike), or "loop", one after the other in one thread. Offline sm_90 (DRSMC, batch
+# 1600, hardware sines, session 30): lanes executes 4,357 instructions a step against the
+# loop's 7,033 (issue estimate 4.14 vs 4.84 us), 68 vs 69 KiB of code, spills 1,188 vs 1,632
+# bytes; it pays 78 shuffles to move values between the two layouts. Not yet timed on a device.
+PAIRS = ("lanes", "loop")
+PAIR = "lanes"
+
+# A barrier at each step of the kernel: a program's warps then run the same code at the same
+# time, so the multiprocessor fetches the long step's instructions once for all of them
+# rather than once a warp (a guess for the full GPU, where 8 warps share a multiprocessor and
+# run at 11-16 % of its issue rate, BENCHMARKS.md). Off until timed (tools/fused_check.py --sync).
+SYNC_WARPS = False
 
 
 def _objs(vecs, kinds) -> list:
@@ -349,6 +369,9 @@ def _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds
 
         def body(k, c_vecs):
             k = k.astype(jnp.int32)
+            if SYNC_WARPS and not interpret:
+                from jax.experimental.pallas import triton as plgpu
+                plgpu.debug_barrier()
             x_vecs = read(r_x, x_shape, x_slots, dtypes_x, b0, k) if x_slots else []
             c_vecs, y_vecs = one_step(fixed_objs, c_vecs, x_vecs, k, (block,))
             if y_slots:

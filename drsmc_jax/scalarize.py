@@ -83,12 +83,16 @@ def shareable(fn):
 
 
 @contextlib.contextmanager
-def sharing(on: bool = True):
+def sharing(on: bool | str = True):
     """Within this block, two calls of one `shareable` function at the same level of the
     step, where the later one's inputs are already computed when the first is reached, run
-    as one loop of two iterations: its code appears once. For a GPU kernel whose step is
-    too long for the instruction cache (the plant's and the nominal model's dynamics,
-    BENCHMARKS.md); the values are those of the two calls."""
+    as one: its code appears once. `on`: "loop" (or True), a loop of two iterations; "lanes",
+    one evaluation on (..., 2) vectors, call a's values in [..., 0] and b's in [..., 1] (a
+    GPU kernel puts the two on two threads); False, each call as written. For a GPU kernel
+    whose step is too long for the instruction cache (the plant's and the nominal model's
+    dynamics, BENCHMARKS.md); the values are those of the two calls."""
+    if on not in (True, False, "loop", "lanes"):
+        raise ValueError(f"sharing: True, False, 'loop' or 'lanes', got {on!r}")
     old = _ctx.sharing
     _ctx.sharing = on
     try:
@@ -280,9 +284,9 @@ def _same_call(a, b) -> bool:
 
 
 def _paired_call(eqn, ins_a, ins_b):
-    """Outputs of eqn's call on ins_a and on ins_b, from one loop of two iterations: the
-    inputs are selected by the iteration, the outputs kept by it (None where every input is
-    a constant: then the calls fold)."""
+    """Outputs of eqn's call on ins_a and on ins_b, from one evaluation (`sharing`): on
+    stacked inputs ("lanes"), or in a loop of two iterations whose inputs are selected by the
+    iteration and outputs kept by it. None where every input is a constant: the calls fold."""
     jaxpr, consts = _sub_jaxpr(eqn)
     shapes = [np.shape(x) for x in ins_a]
     ea = [e for x in ins_a for e in np.asarray(x, object).reshape(-1)]
@@ -305,6 +309,24 @@ def _paired_call(eqn, ins_a, ins_b):
             res.append(pack(list(vals[k:k + m]), sh))
             k += m
         return res
+
+    if _ctx.sharing == "lanes":
+        # one evaluation on (..., 2) vectors: call a's values in [..., 0], b's in [..., 1]
+        it = iter(jnp.stack([a, b], axis=-1) for a, b in zip(va, vb))
+        args = unflat([fixed[k] if k in fixed else next(it) for k in range(len(ea))], shapes)
+        outs = [e for o in evaluate(jaxpr, consts, args) for e in np.asarray(o, object).reshape(-1)]
+        oa, ob = [], []
+        for e, d in zip(outs, out_dtypes):
+            if is_const(e):  # from the calls' common constants alone: the same for both
+                oa.append(e)
+                ob.append(e)
+                continue
+            e = jnp.broadcast_to(e.astype(d), template.shape + (2,))
+            x, y = jnp.split(e, 2, axis=-1)
+            oa.append(x.reshape(template.shape))
+            ob.append(y.reshape(template.shape))
+        out_shapes = [sh for sh, _ in out_kinds]
+        return unflat(oa, out_shapes), unflat(ob, out_shapes)
 
     def body(i, carry):
         first = i == 0

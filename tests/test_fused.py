@@ -422,11 +422,12 @@ def test_scalarize_lowers_named_primitives_as_given(rng):
     assert fused._HW_MATH["sin"](jnp.zeros(4), jnp.float64) is None
 
 
-def test_scalarize_runs_two_calls_of_a_shareable_function_as_one_loop(rng):
+@pytest.mark.parametrize("how", ["loop", "lanes"])
+def test_scalarize_runs_two_calls_of_a_shareable_function_as_one(rng, how):
     """Inside `sharing`, the later call of a `shareable` function whose inputs are ready when
-    the first is reached runs with it in a loop of two: its code appears once, the values are
-    the two calls' own; a call whose inputs come later, and everything outside `sharing`,
-    runs as written."""
+    the first is reached runs with it, in a loop of two or on stacked (..., 2) inputs: its code
+    appears once, the values are the two calls' own; a call whose inputs come later, and
+    everything outside `sharing`, runs as written."""
     def g(a, b):
         return [jnp.sin(a[0]) * b + a[1], 2.0 * b + 0.5]
     h = scalarize.shareable(g)
@@ -451,12 +452,16 @@ def test_scalarize_runs_two_calls_of_a_shareable_function_as_one_loop(rng):
             count(v.jaxpr, name) for v in e.params.values() if hasattr(v, "jaxpr")) for e in j.eqns)
         loops = count(jx.jaxpr, "while") + count(jx.jaxpr, "scan")
         return [np.asarray(v) for v in one(xs, ys, zs)], count(jx.jaxpr, "sin"), loops
-    (got, sins, loops), (ref, sins0, loops0) = run(True), run(False)
+    (got, sins, loops), (ref, sins0, loops0) = run(how), run(False)
     for a, b in zip(got, ref):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_allclose(ref[1], 2.0 * np.asarray(ys) + 0.5, rtol=1e-14)
     assert (sins0, loops0) == (3, 0)
-    assert (sins, loops) == (2, 1)  # the first and the third call in one loop, the second alone
+    # the first and the third call as one, the second alone
+    assert (sins, loops) == (2, 1 if how == "loop" else 0)
+    with pytest.raises(ValueError, match="sharing"):
+        with scalarize.sharing("both"):
+            pass
 
 
 def test_drsmc_kernel_runs_the_two_dynamics_as_one_piece_of_code(cfg, setup, monkeypatch):

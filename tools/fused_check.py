@@ -7,8 +7,8 @@ divergence flags and the wall time of each, side by side in one process.
 --blocks also times the kernel at each block size (rollouts per program); --hw-math times it
 with libdevice's and with the GPU's own sines and cosines (fused.HW_MATH) in place of the
 default's one row; --share times it with the plant's and the nominal model's dynamics as
-one piece of code and as two (fused.SHARE_CALLS), and with the TD's two fhan calls paired too
-(td.SHARE_FHAN).
+one piece of code (fused.SHARE_CALLS: on two lanes and in a loop, fused.PAIRS) and as two,
+and with the TD's two fhan calls paired too (td.SHARE_FHAN).
 """
 import argparse
 import time
@@ -32,6 +32,8 @@ def main():
     ap.add_argument("--mode", default="auto", help="fused loop mode (auto, xla, pallas, interpret)")
     ap.add_argument("--blocks", default="", help="block sizes to time the fused loop at (default: its own)")
     ap.add_argument("--hw-math", action="store_true", help="also the kernel with libdevice's and with the GPU's sin/cos")
+    ap.add_argument("--sync", action="store_true",
+                    help="also the kernel with a barrier at each step (fused.SYNC_WARPS), at each --blocks size too")
     ap.add_argument("--share", action="store_true",
                     help="the kernel with and without the dynamics' calls paired (fused.SHARE_CALLS), and with "
                          "the TD's paired too (td.SHARE_FHAN), not the MJX scan")
@@ -60,8 +62,8 @@ def main():
             reducer=red)))}
         runs["fused scan"] = jax.jit(jax.vmap(loop.make_rollout(arm, ctrl, T, sensor=sensor, reducer=red)))
         if args.share:
-            for on in (False, True):
-                runs[f"fused loop, calls {'paired' if on else 'apart'}"] = jax.jit(fused.make_batched(
+            for on in (False, "loop", "lanes"):
+                runs[f"fused loop, calls {'paired, ' + on if on else 'apart'}"] = jax.jit(fused.make_batched(
                     arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, share_calls=on))
             if name in ("ladrc", "drsmc", "smc"):  # the TD's two fhan calls paired too (td.SHARE_FHAN)
                 runs["fused loop, calls paired, TD's too"] = fhan_shared(jax.jit(fused.make_batched(
@@ -72,9 +74,14 @@ def main():
             for hw, tag in ((False, "libdevice"), (True, "hardware")):
                 runs[f"fused loop, {tag} sin/cos"] = jax.jit(fused.make_batched(
                     arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, hw_math=hw))
-        for blk in [int(b) for b in args.blocks.split(",") if b]:
-            runs[f"fused loop block {blk}"] = jax.jit(fused.make_batched(
-                arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, block=blk))
+        for blk in [None] * args.sync + [int(b) for b in args.blocks.split(",") if b]:
+            if blk is not None:
+                runs[f"fused loop block {blk}"] = jax.jit(fused.make_batched(
+                    arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, block=blk))
+            if args.sync:
+                runs[f"fused loop{f' block {blk}' if blk else ''}, warps synced"] = with_setting(
+                    fused, "SYNC_WARPS", True, jax.jit(fused.make_batched(
+                        arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, block=blk)))
         out, w = {}, max(map(len, runs))
         for tag, f in runs.items():
             t0 = time.perf_counter()
@@ -95,17 +102,22 @@ def main():
             print(f"{name:<6} {tag} vs fused scan: max rel |dJ_e| {rel:.2e}, same divergence flags {same_div}")
 
 
-def fhan_shared(f):
-    """f traced with the TD's two fhan calls shareable (td.SHARE_FHAN)."""
-    from drsmc_jax import td
-
+def with_setting(module, name, value, f):
+    """f traced (on its first call) with module.name = value."""
     def run(*a):
-        old, td.SHARE_FHAN = td.SHARE_FHAN, True
+        old = getattr(module, name)
+        setattr(module, name, value)
         try:
             return f(*a)
         finally:
-            td.SHARE_FHAN = old
+            setattr(module, name, old)
     return run
+
+
+def fhan_shared(f):
+    """f traced with the TD's two fhan calls shareable (td.SHARE_FHAN)."""
+    from drsmc_jax import td
+    return with_setting(td, "SHARE_FHAN", True, f)
 
 
 def cbase_fix(name, params, p0):

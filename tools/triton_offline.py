@@ -138,6 +138,9 @@ def main():
                     "without it libdevice's, whatever the default)")
     ap.add_argument("--apart", action="store_true",
                     help="the plant's and the nominal model's dynamics as two pieces of code (fused.SHARE_CALLS off)")
+    ap.add_argument("--pair", default=None, choices=("lanes", "loop"),
+                    help="how paired calls run (fused.PAIR; default its own)")
+    ap.add_argument("--fhan", action="store_true", help="the TD's two fhan calls paired too (td.SHARE_FHAN)")
     args = ap.parse_args()
     got = _capture_triton()
     from drsmc_jax import config as cfglib, controllers, fused, objectives, tune
@@ -146,6 +149,9 @@ def main():
         fused.CHUNK = args.chunk
     fused.HW_MATH = args.hw_math
     fused.SHARE_CALLS = not args.apart  # whatever the batch ("auto" pairs below fused.SMALL_BATCH only)
+    fused.PAIR = args.pair or fused.PAIR
+    from drsmc_jax import td
+    td.SHARE_FHAN = args.fhan
     cfg = cfglib.load_config()
     arm0 = cfglib.arm_from_config(cfg)
     st = tune.settings_from_config(cfg)
@@ -156,7 +162,8 @@ def main():
     out = args.keep or tempfile.mkdtemp()
     os.makedirs(out, exist_ok=True)
     print(f"sm_90, batch {B}, horizon {T}, block {args.block or 'default'}, chunk {fused.CHUNK}, "
-          f"{'hardware' if args.hw_math else 'libdevice'} sin/cos, dynamics {'apart' if args.apart else 'paired'}, "
+          f"{'hardware' if args.hw_math else 'libdevice'} sin/cos, "
+          f"dynamics {'apart' if args.apart else 'paired on ' + fused.PAIR}{', fhan paired' if args.fhan else ''}, "
           f"jax {jax.__version__}")
     for name in args.controllers.split(","):
         c = controllers.make(name, arm)
