@@ -32,6 +32,7 @@ def main():
     ap.add_argument("--mode", default="auto", help="fused loop mode (auto, xla, pallas, interpret)")
     ap.add_argument("--blocks", default="", help="block sizes to time the fused loop at (default: its own)")
     ap.add_argument("--hw-math", action="store_true", help="also the kernel with libdevice's and with the GPU's sin/cos")
+    ap.add_argument("--no-mjx", action="store_true", help="leave the MJX scan out (its compile is the longest)")
     ap.add_argument("--sync", action="store_true",
                     help="also the kernel with a barrier at each step (fused.SYNC_WARPS), at each --blocks size too")
     ap.add_argument("--share", action="store_true",
@@ -57,7 +58,7 @@ def main():
         scale = 1.0 + 0.2 * (jnp.arange(B) % 7 - 3) / 3
         params = jax.tree_util.tree_map(lambda x: x[None] * scale.reshape((B,) + (1,) * x.ndim).astype(x.dtype), p0)
         params = cbase_fix(name, params, p0)
-        runs = {} if args.share else {"mjx scan": jax.jit(jax.vmap(loop.make_rollout(
+        runs = {} if args.share or args.no_mjx else {"mjx scan": jax.jit(jax.vmap(loop.make_rollout(
             resolve_backend(arm0, "mjx"), controllers.make(name, resolve_backend(arm0, "mjx")), T, sensor=sensor,
             reducer=red)))}
         runs["fused scan"] = jax.jit(jax.vmap(loop.make_rollout(arm, ctrl, T, sensor=sensor, reducer=red)))
