@@ -71,10 +71,10 @@ def td_update(p: TDParams, s: TDState, q_d, h: float, eps: float = 0.0) -> TDSta
 
 
 # The fused GPU kernel pairs the two stages' fhan calls into one piece of code
-# (scalarize.sharing). Off: with fhan as two selects it no longer shrinks the kernel (offline
-# sm_90, DRSMC's step loop 4,447 -> 4,448 instructions, 69 -> 70 KiB, the same issue estimate;
-# BENCHMARKS.md); unmeasured on a GPU (tools/fused_check.py --share).
-SHARE_FHAN = False
+# (scalarize.sharing). Offline sm_90 (DRSMC, batch 1600, BENCHMARKS.md): on two lanes
+# (fused.PAIR) the step loop 4,356 -> 4,206 instructions, issue estimate 4.14 -> 3.84 us; in a
+# loop of two it changes nothing (4,447 -> 4,448). Unmeasured on a GPU (tools/fused_check.py --share).
+SHARE_FHAN = True
 
 
 @functools.lru_cache(maxsize=None)

@@ -477,7 +477,7 @@ def test_drsmc_kernel_runs_the_two_dynamics_as_one_piece_of_code(cfg, setup, mon
     a = arms["fused"]
     assert fused.SHARE_CALLS == "auto"
     dyn, both = ["shared__chain_dynamics"], ["shared__chain_dynamics", "shared__td_fhan"]
-    assert not td.SHARE_FHAN
+    assert td.SHARE_FHAN
     for name, mode, want, small, fhan in (
             ("drsmc", "pallas", dyn, 16384, False), ("drsmc", "pallas", both, 16384, True),
             ("pid", "pallas", [], 16384, True), ("drsmc", "xla", [], 16384, True),

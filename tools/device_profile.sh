@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Where the fused kernel's time goes on the device: for each batch, tools/fused_check.py --share
-# times the DRSMC kernel with its calls apart, paired, and paired with the TD's too (unprofiled, so
-# its timings stand); then the same program runs again under Nsight Compute (Firecracker machines
+# times the DRSMC kernel with its calls apart, paired (on lanes, in a loop), and with the TD's
+# apart (unprofiled, so its timings stand); then the same program runs again under Nsight Compute (Firecracker machines
 # only), reading every launch of the kernel from the compilation cache the first run filled: its
 # timings there are the profiler's, not the kernel's. The stall reasons say whether the warps wait
 # on instruction fetch ("no instruction"), on spilled registers ("long scoreboard") or on math.

@@ -8,7 +8,7 @@ divergence flags and the wall time of each, side by side in one process.
 with libdevice's and with the GPU's own sines and cosines (fused.HW_MATH) in place of the
 default's one row; --share times it with the plant's and the nominal model's dynamics as
 one piece of code (fused.SHARE_CALLS: on two lanes and in a loop, fused.PAIRS) and as two,
-and with the TD's two fhan calls paired too (td.SHARE_FHAN).
+and with the TD's two fhan calls apart (td.SHARE_FHAN off).
 """
 import argparse
 import time
@@ -37,7 +37,7 @@ def main():
                     help="also the kernel with a barrier at each step (fused.SYNC_WARPS), at each --blocks size too")
     ap.add_argument("--share", action="store_true",
                     help="the kernel with and without the dynamics' calls paired (fused.SHARE_CALLS), and with "
-                         "the TD's paired too (td.SHARE_FHAN), not the MJX scan")
+                         "the TD's apart (td.SHARE_FHAN off), not the MJX scan")
     args = ap.parse_args()
     compile_cache.enable()  # a second run of the same kernels (under a profiler) skips their compiles
     cfg = cfglib.load_config()
@@ -66,8 +66,8 @@ def main():
             for on in (False, "loop", "lanes"):
                 runs[f"fused loop, calls {'paired, ' + on if on else 'apart'}"] = jax.jit(fused.make_batched(
                     arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, share_calls=on))
-            if name in ("ladrc", "drsmc", "smc"):  # the TD's two fhan calls paired too (td.SHARE_FHAN)
-                runs["fused loop, calls paired, TD's too"] = fhan_shared(jax.jit(fused.make_batched(
+            if name in ("ladrc", "drsmc", "smc"):  # the TD's two fhan calls apart (td.SHARE_FHAN off)
+                runs["fused loop, calls paired, lanes, TD's apart"] = fhan_apart(jax.jit(fused.make_batched(
                     arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, share_calls=True)))
         elif not args.hw_math:  # with it, the two rows below (the default is one of them)
             runs["fused loop"] = jax.jit(fused.make_batched(arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode))
@@ -115,10 +115,10 @@ def with_setting(module, name, value, f):
     return run
 
 
-def fhan_shared(f):
-    """f traced with the TD's two fhan calls shareable (td.SHARE_FHAN)."""
+def fhan_apart(f):
+    """f traced with the TD's two fhan calls as two (td.SHARE_FHAN off)."""
     from drsmc_jax import td
-    return with_setting(td, "SHARE_FHAN", True, f)
+    return with_setting(td, "SHARE_FHAN", False, f)
 
 
 def cbase_fix(name, params, p0):

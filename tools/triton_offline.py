@@ -140,7 +140,7 @@ def main():
                     help="the plant's and the nominal model's dynamics as two pieces of code (fused.SHARE_CALLS off)")
     ap.add_argument("--pair", default=None, choices=("lanes", "loop"),
                     help="how paired calls run (fused.PAIR; default its own)")
-    ap.add_argument("--fhan", action="store_true", help="the TD's two fhan calls paired too (td.SHARE_FHAN)")
+    ap.add_argument("--fhan-apart", action="store_true", help="the TD's two fhan calls apart (td.SHARE_FHAN off)")
     args = ap.parse_args()
     got = _capture_triton()
     from drsmc_jax import config as cfglib, controllers, fused, objectives, tune
@@ -151,7 +151,7 @@ def main():
     fused.SHARE_CALLS = not args.apart  # whatever the batch ("auto" pairs below fused.SMALL_BATCH only)
     fused.PAIR = args.pair or fused.PAIR
     from drsmc_jax import td
-    td.SHARE_FHAN = args.fhan
+    td.SHARE_FHAN = not args.fhan_apart
     cfg = cfglib.load_config()
     arm0 = cfglib.arm_from_config(cfg)
     st = tune.settings_from_config(cfg)
@@ -163,7 +163,7 @@ def main():
     os.makedirs(out, exist_ok=True)
     print(f"sm_90, batch {B}, horizon {T}, block {args.block or 'default'}, chunk {fused.CHUNK}, "
           f"{'hardware' if args.hw_math else 'libdevice'} sin/cos, "
-          f"dynamics {'apart' if args.apart else 'paired on ' + fused.PAIR}{', fhan paired' if args.fhan else ''}, "
+          f"dynamics {'apart' if args.apart else 'paired on ' + fused.PAIR}{', fhan apart' if args.fhan_apart else ''}, "
           f"jax {jax.__version__}")
     for name in args.controllers.split(","):
         c = controllers.make(name, arm)
