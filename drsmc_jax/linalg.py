@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from drsmc_jax import scalarize
+
 
 def spd_solve(A, b):
     """x with A x = b for a symmetric positive definite (n, n) `A` and (n,) `b`
@@ -31,6 +33,22 @@ def spd_solve(A, b):
     for i in reversed(range(n)):  # L^T x = y
         x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, n)), jnp.zeros_like(b[i]))) / L[i][i]
     return jnp.stack(x)
+
+
+def spd_solve_lists(A, b):
+    return spd_solve(A, b)
+
+
+_shared_solve = scalarize.shareable(spd_solve_lists)
+
+
+def spd_solve_shareable(A, b):
+    """spd_solve as one `scalarize.shareable` call on nested lists, so the fused kernel can
+    run two solves of a step (DRSMC's b0u and the plant's acceleration) as one piece of code."""
+    n = len(b)
+    dt = jnp.result_type(*[A[i][j] for i in range(n) for j in range(i + 1)], *[b[i] for i in range(n)])
+    return _shared_solve([[jnp.asarray(A[i][j], dt) for j in range(n)] for i in range(n)],
+                         [jnp.asarray(b[i], dt) for i in range(n)])
 
 
 def matvec(A, x):

@@ -183,7 +183,7 @@ def _fused_step(arm: Arm, state: PlantState, tau, mjx_model):
         b = damping + slope
         rhs = tau - f - damping * s.qvel
         A = [[D[i][j] + h * b[i] if i == j else D[i][j] for j in range(len(D))] for i in range(len(D))]
-        qacc = linalg.spd_solve(A, [rhs[i] - bias[i] for i in range(len(D))])
+        qacc = linalg.spd_solve_shareable(A, [rhs[i] - bias[i] for i in range(len(D))])
         qvel = s.qvel + h * qacc
         return PlantState(s.qpos + h * qvel, qvel), None
 

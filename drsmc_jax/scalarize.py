@@ -250,26 +250,65 @@ def evaluate(jaxpr, consts, args) -> list:
         if np.shape(a) != tuple(v.aval.shape):
             raise ValueError(f"scalarize: input of shape {np.shape(a)} for a {v.aval.shape} variable")
         env[v] = a
-    ready = lambda v: isinstance(v, jcore.Literal) or v in env  # noqa: E731
+    eqns = jaxpr.eqns
     done = {}  # eqn index -> outputs computed with an earlier call (sharing)
-    for n, eqn in enumerate(jaxpr.eqns):
-        ins = [read(v) for v in eqn.invars]
-        if n in done:
-            outs = done.pop(n)
-        elif _ctx.sharing and _shared_name(eqn):
-            mate = next((m for m in range(n + 1, len(jaxpr.eqns)) if m not in done
-                         and _same_call(eqn, jaxpr.eqns[m]) and all(ready(v) for v in jaxpr.eqns[m].invars)), None)
-            pair = None if mate is None else _paired_call(eqn, ins, [read(v) for v in jaxpr.eqns[mate].invars])
-            if pair is None:
-                outs = _eqn(eqn, ins)
-            else:
-                outs, done[mate] = pair
-        else:
-            outs = _eqn(eqn, ins)
-        for v, o in zip(eqn.outvars, outs):
+    hoisted = set()  # eqns run early, for a later shareable call's inputs (sharing)
+    producer = {v: i for i, e in enumerate(eqns) for v in e.outvars} if _ctx.sharing else {}
+
+    def run(i, outs=None):
+        e = eqns[i]
+        outs = _eqn(e, [read(v) for v in e.invars]) if outs is None else outs
+        for v, o in zip(e.outvars, outs):
             if not isinstance(v, jcore.DropVar):
                 env[v] = o
+
+    for n, eqn in enumerate(eqns):
+        if n in hoisted:
+            continue
+        if n in done:
+            run(n, done.pop(n))
+            continue
+        pair = None
+        if _ctx.sharing and _shared_name(eqn):
+            for m in range(n + 1, len(eqns)):
+                if m in done or m in hoisted or not _same_call(eqn, eqns[m]):
+                    continue
+                early = _inputs_cone(eqns, producer, n, m, env, done)
+                if early is None:
+                    continue
+                for i in early:
+                    run(i, done.pop(i, None))
+                hoisted.update(early)
+                pair = _paired_call(eqn, [read(v) for v in eqn.invars], [read(v) for v in eqns[m].invars])
+                if pair is not None:
+                    done[m] = pair[1]
+                break
+        run(n, None if pair is None else pair[0])
     return [read(v) for v in jaxpr.outvars]
+
+
+def _inputs_cone(eqns, producer, n, m, env, done):
+    """The eqns between n and m that eqn m's inputs wait for (in order), when none of them
+    reads eqn n's outputs or is a shareable call not yet computed (`done` holds those paired
+    already): running them first makes the two calls pairable. None otherwise."""
+    first = set(v for v in eqns[n].outvars)
+    need, todo = set(), [v for v in eqns[m].invars if not isinstance(v, jcore.Literal)]
+    while todo:
+        v = todo.pop()
+        if v in env:
+            continue
+        if v in first:
+            return None
+        i = producer.get(v)
+        if i is None or not n < i < m:
+            return None
+        if i in need:
+            continue
+        if _shared_name(eqns[i]) and i not in done:
+            return None
+        need.add(i)
+        todo += [u for u in eqns[i].invars if not isinstance(u, jcore.Literal)]
+    return sorted(need)
 
 
 def _shared_name(eqn) -> bool:

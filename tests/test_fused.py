@@ -424,18 +424,20 @@ def test_scalarize_lowers_named_primitives_as_given(rng):
 
 @pytest.mark.parametrize("how", ["loop", "lanes"])
 def test_scalarize_runs_two_calls_of_a_shareable_function_as_one(rng, how):
-    """Inside `sharing`, the later call of a `shareable` function whose inputs are ready when
-    the first is reached runs with it, in a loop of two or on stacked (..., 2) inputs: its code
-    appears once, the values are the two calls' own; a call whose inputs come later, and
-    everything outside `sharing`, runs as written."""
+    """Inside `sharing`, a later call of a `shareable` function runs with the first, in a loop
+    of two or on stacked (..., 2) inputs, where its inputs do not depend on the first call's
+    outputs (what they wait for runs early): its code appears once, the values are the two
+    calls' own; everything outside `sharing` runs as written."""
     def g(a, b):
         return [jnp.sin(a[0]) * b + a[1], 2.0 * b + 0.5]
     h = scalarize.shareable(g)
 
     def f(x, y, z):
         u = h(x, y)
-        w = h(x + u[0], u[1])  # its inputs come after the first call
-        return h(z, y)[0] + u[0] * w[1] + w[0], u[1]  # its inputs: ready at the first call
+        w = h(x + u[0], u[1])  # its inputs come from the first call: not paired with it
+        c = jnp.cos(z)  # traced after w: run early, so that the last call pairs with w
+        # h(z, y)'s inputs are ready at the first call
+        return h(z, y)[0] + u[0] * w[1] + w[0] + h(c, y)[0] * w[1], u[1]
 
     B = 4
     xs, zs = (jnp.asarray(rng.normal(size=(B, 2))) for _ in range(2))
@@ -456,19 +458,20 @@ def test_scalarize_runs_two_calls_of_a_shareable_function_as_one(rng, how):
     for a, b in zip(got, ref):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_allclose(ref[1], 2.0 * np.asarray(ys) + 0.5, rtol=1e-14)
-    assert (sins0, loops0) == (3, 0)
-    # the first and the third call as one, the second alone
-    assert (sins, loops) == (2, 1 if how == "loop" else 0)
+    assert (sins0, loops0) == (4, 0)
+    # the first and the third call as one, the second and the fourth as one
+    assert (sins, loops) == (2, 2 if how == "loop" else 0)
     with pytest.raises(ValueError, match="sharing"):
         with scalarize.sharing("both"):
             pass
 
 
 def test_drsmc_kernel_runs_the_two_dynamics_as_one_piece_of_code(cfg, setup, monkeypatch):
-    """The DRSMC kernel pairs the plant's dynamics with the nominal model's (one loop of two,
-    fused.SHARE_CALLS) below SMALL_BATCH rollouts, and with td.SHARE_FHAN the TD's two fhan
-    calls too; PID, with no nominal model and no TD, has nothing to pair; the CPU loop pairs
-    nothing (the interpreted kernel's values are checked against the MJX scan above)."""
+    """The DRSMC kernel pairs the plant's dynamics with the nominal model's and the plant's
+    solve with the law's (fused.SHARE_CALLS) below SMALL_BATCH rollouts, and with td.SHARE_FHAN
+    the TD's two fhan calls too; SMC has one solve; PID, with no nominal model and no TD, has
+    nothing to pair; the CPU loop pairs nothing (the interpreted kernel's values are checked
+    against the MJX scan above)."""
     pairs = []
     paired = scalarize._paired_call
     monkeypatch.setattr(scalarize, "_paired_call", lambda eqn, a, b: (pairs.append(eqn.params["name"]),
@@ -476,11 +479,13 @@ def test_drsmc_kernel_runs_the_two_dynamics_as_one_piece_of_code(cfg, setup, mon
     arms, sc, red, sensor = setup
     a = arms["fused"]
     assert fused.SHARE_CALLS == "auto"
-    dyn, both = ["shared__chain_dynamics"], ["shared__chain_dynamics", "shared__td_fhan"]
+    dyn = ["shared__chain_dynamics", "shared__spd_solve_lists"]  # the plant's and the nominal's; two solves
+    both = dyn + ["shared__td_fhan"]
     assert td.SHARE_FHAN
     for name, mode, want, small, fhan in (
             ("drsmc", "pallas", dyn, 16384, False), ("drsmc", "pallas", both, 16384, True),
-            ("pid", "pallas", [], 16384, True), ("drsmc", "xla", [], 16384, True),
+            ("pid", "pallas", [], 16384, True), ("smc", "pallas", ["shared__chain_dynamics", "shared__td_fhan"], 16384, True),
+            ("drsmc", "xla", [], 16384, True),
             ("drsmc", "pallas", [], 3, True)):
         monkeypatch.setattr(fused, "SMALL_BATCH", small)  # "auto": paired below it (3 rollouts here)
         monkeypatch.setattr(td, "SHARE_FHAN", fhan)

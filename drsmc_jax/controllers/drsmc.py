@@ -20,7 +20,7 @@ from drsmc_jax import td as td_lib
 from drsmc_jax.controllers.base import Controller, Obs, register
 from drsmc_jax.controllers.common import FeedForward, Sliding, check_positive, friction_feedforward, law_reference
 from drsmc_jax.controllers.smc import _law_setup, _reach
-from drsmc_jax.linalg import matvec, spd_solve
+from drsmc_jax.linalg import matvec, spd_solve_shareable
 
 
 class Bound(NamedTuple):
@@ -70,7 +70,7 @@ def make_drsmc(arm, *, td_eps: float = 0.0, switch_mode: str = "sign", nominal_m
         D, h = nom.lists(obs.q, z2)
         tau_fw = friction_feedforward(p.feedforward.kf, fc1, fc2, r2)
         u = jnp.clip(matvec(D, v + r3 - z3 + bound) + h + tau_fw, -u_max, u_max)
-        b0u = spd_solve(D, u - h - tau_fw)  # D is SPD: unrolled Cholesky, no LAPACK call per step
+        b0u = spd_solve_shareable(D, u - h - tau_fw)  # D is SPD: unrolled Cholesky, no LAPACK call per step
         aux = {"z1": z[:, 0], "z2": z2, "z3": z3, "s": sv, "b0u": b0u,
                "q1": td.q1, "q2": td.q2, "q3": td.q3, "ref": r1, "dref": r2, "tau_fw": tau_fw}
         return u, DRSMCState(td, es, b0u), aux
