@@ -94,6 +94,8 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
     if how not in PAIRS:
         raise ValueError(f"fused.PAIR must be one of {PAIRS}, got {how!r}")
     pair = how if kernel and (share_calls in PAIRS or setting(share_calls, SHARE_CALLS)) else False
+    if pair and not scalarize.has_pairs(closed.jaxpr):
+        pair = False  # nothing to pair (PID): one thread a rollout
     lanes = 2 if pair == "lanes" else 1
 
     def one_step(fixed_objs, c_vecs, x_vecs, k, batch_shape):

@@ -311,6 +311,16 @@ def _inputs_cone(eqns, producer, n, m, env, done):
     return sorted(need)
 
 
+def has_pairs(jaxpr) -> bool:
+    """Whether some level of `jaxpr` (a core.Jaxpr) calls one `shareable` function twice:
+    what `sharing` could pair."""
+    names = [str(e.params.get("name")) for e in jaxpr.eqns if _shared_name(e)]
+    if len(names) != len(set(names)):
+        return True
+    return any(has_pairs(_sub_jaxpr(e)[0]) for e in jaxpr.eqns
+               if e.primitive.name in _CALLS and not _shared_name(e))
+
+
 def _shared_name(eqn) -> bool:
     return eqn.primitive.name in ("pjit", "jit") and str(eqn.params.get("name", "")).startswith(SHARED)
 

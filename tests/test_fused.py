@@ -472,28 +472,33 @@ def test_drsmc_kernel_runs_the_two_dynamics_as_one_piece_of_code(cfg, setup, mon
     the TD's two fhan calls too; SMC has one solve; PID, with no nominal model and no TD, has
     nothing to pair; the CPU loop pairs nothing (the interpreted kernel's values are checked
     against the MJX scan above)."""
-    pairs = []
-    paired = scalarize._paired_call
+    pairs, blocks = [], []
+    paired, pallas_scan = scalarize._paired_call, fused._pallas_scan
     monkeypatch.setattr(scalarize, "_paired_call", lambda eqn, a, b: (pairs.append(eqn.params["name"]),
                                                                         paired(eqn, a, b))[1])
+    monkeypatch.setattr(fused, "_pallas_scan", lambda *a: (blocks.append(a[-3:-1]), pallas_scan(*a))[1])
     arms, sc, red, sensor = setup
     a = arms["fused"]
     assert fused.SHARE_CALLS == "auto"
     dyn = ["shared__chain_dynamics", "shared__spd_solve_lists"]  # the plant's and the nominal's; two solves
     both = dyn + ["shared__td_fhan"]
     assert td.SHARE_FHAN
-    for name, mode, want, small, fhan in (
-            ("drsmc", "pallas", dyn, 16384, False), ("drsmc", "pallas", both, 16384, True),
-            ("pid", "pallas", [], 16384, True), ("smc", "pallas", ["shared__chain_dynamics", "shared__td_fhan"], 16384, True),
-            ("drsmc", "xla", [], 16384, True),
-            ("drsmc", "pallas", [], 3, True)):
+    # (block, warps): a paired rollout on two lanes, 16 rollouts a warp; one lane where nothing pairs
+    for name, mode, want, small, fhan, blk in (
+            ("drsmc", "pallas", dyn, 16384, False, (16, 1)), ("drsmc", "pallas", both, 16384, True, (16, 1)),
+            ("pid", "pallas", [], 16384, True, (32, 1)),
+            ("smc", "pallas", ["shared__chain_dynamics", "shared__td_fhan"], 16384, True, (16, 1)),
+            ("drsmc", "xla", [], 16384, True, None),
+            ("drsmc", "pallas", [], 3, True, (128, 4))):
         monkeypatch.setattr(fused, "SMALL_BATCH", small)  # "auto": paired below it (3 rollouts here)
         monkeypatch.setattr(td, "SHARE_FHAN", fhan)
         c = controllers.make(name, a)
         pairs.clear()
+        blocks.clear()
         jax.jit(fused.make_batched(a, c, 5, sensor=sensor, reducer=red, mode=mode)).trace(
             _batched_gains(cfg, c, a, sc.q0.shape[0]), sc)
         assert sorted(pairs) == want, (name, mode, small, pairs)
+        assert blocks == ([] if blk is None else [blk]), (name, mode, small, blocks)
 
 
 def test_kernel_takes_empty_leaves():

@@ -196,7 +196,8 @@ def main():
                   f"(static, cold paths included): "
                   f"local loads {ops['LDL']}, local stores {ops['STL']}, global loads {ops['LDG']}; {top}")
             cyc = _issue_estimate(loop_ins)
-            print(f"{name:<6} in-order issue estimate for one warp: {cyc:,} cycles a step = "
+            print(f"{name:<6} in-order issue estimate for one warp ({len(loop_ins):,} instructions executed a step): "
+                  f"{cyc:,} cycles a step = "
                   f"{cyc / 1.98e3:.2f} us at 1.98 GHz (dependencies only; no instruction fetch)")
 
 
