@@ -3,6 +3,8 @@ float64, every controller, 2 s of the Eq. 29 disturbance case and of training
 scenarios, as an XLA loop (the CPU path) and as the Pallas kernel run in Pallas's
 interpreter; the kernel's Triton lowering without a GPU; the GA's choices; the
 refusals. The scalarizer itself is checked against jax on the primitives it rewrites."""
+import collections
+import contextlib
 import dataclasses
 
 import jax
@@ -390,6 +392,34 @@ def test_scalarize_contracts_multiply_adds(rng):
     calls.clear()
     scalarize.evaluate(closed.jaxpr, closed.consts, args)
     assert not calls  # outside the block nothing contracts
+
+
+def test_scalarize_divides_by_a_root_with_one_rsqrt(rng):
+    """Inside `contracting`, divisions by one sqrt(x) become products with one rsqrt(x) (the
+    solve's pivots: one special-function call instead of a root and a division each); the
+    values agree to round-off; outside the block the code is as written."""
+    def f(x, y):
+        r = jnp.sqrt(x[0] * x[0] + 1.0)
+        return y[0] / r, y[1] / r + x[1], r, x[1] / y[1]
+
+    B = 4
+    xs, ys = rng.normal(size=(B, 2)), rng.normal(size=(B, 2))
+    closed = jax.make_jaxpr(f)(xs[0], ys[0])
+    args = [scalarize.split_batch(jnp.asarray(xs)), scalarize.split_batch(jnp.asarray(ys))]
+
+    def run(contract):
+        def one(a, b):
+            with scalarize.contracting(lambda p, q, c: p * q + c) if contract else contextlib.nullcontext():
+                outs = scalarize.evaluate(closed.jaxpr, closed.consts, [scalarize.split_batch(a), scalarize.split_batch(b)])
+            return [scalarize.vectors(o, (B,), a.dtype)[0] for o in outs]
+        prims = collections.Counter(e.primitive.name for e in jax.make_jaxpr(one)(jnp.asarray(xs), jnp.asarray(ys)).jaxpr.eqns)
+        return [np.asarray(v) for v in one(jnp.asarray(xs), jnp.asarray(ys))], prims
+    (got, prims), (ref, prims0) = run(True), run(False)
+    for a, b in zip(got, ref):
+        np.testing.assert_allclose(a, b, rtol=1e-14)
+    np.testing.assert_allclose(ref[0], ys[:, 0] / np.sqrt(xs[:, 0] ** 2 + 1), rtol=1e-14)
+    assert (prims["rsqrt"], prims["div"]) == (1, 1)  # x[1] / y[1] stays a division
+    assert (prims0["rsqrt"], prims0["div"]) == (0, 3)
 
 
 def test_scalarize_lowers_named_primitives_as_given(rng):

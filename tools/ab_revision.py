@@ -21,17 +21,30 @@ import drsmc_jax  # noqa: F401  (XLA CPU flag before JAX starts)
 import jax
 import numpy as np
 
-from drsmc_jax import chain, controllers, loop, objectives, td, tune
+from drsmc_jax import chain, controllers, linalg, loop, objectives, scalarize, td, tune
 from drsmc_jax import config as cfglib
 from drsmc_jax.plant import resolve_backend
 
-PATCHED = {"td": (td, ("fhan",)), "chain": (chain, ("make_dynamics",))}
+# What each module's old variant replaces. A `scalarize.shareable` call is jitted, so its trace
+# is cached by the function: each variant brings its own (td_update with its own fhan calls,
+# linalg's _shared_solve around its own spd_solve), never the other's cached trace.
+PATCHED = {"td": (td, ("fhan", "td_update")), "chain": (chain, ("make_dynamics",)),
+           "linalg": (linalg, ("spd_solve", "_shared_solve"))}
 
 
 def old_module(rev: str, name: str) -> types.ModuleType:
     src = subprocess.check_output(["git", "show", f"{rev}:drsmc_jax/{name}.py"], text=True)
     mod = types.ModuleType(f"_old_{name}")
     exec(compile(src, f"<{rev}:drsmc_jax/{name}.py>", "exec"), mod.__dict__)
+    cur = PATCHED[name][0]
+    for k, v in list(mod.__dict__.items()):  # the state types stay the current ones (scan carries)
+        if isinstance(v, type) and issubclass(v, tuple) and hasattr(v, "_fields") \
+                and getattr(getattr(cur, k, None), "_fields", None) == v._fields:
+            setattr(mod, k, getattr(cur, k))
+    if name == "linalg" and not hasattr(mod, "_shared_solve"):  # before the solve was shareable
+        def spd_solve_lists(A, b):
+            return mod.spd_solve(A, b)
+        mod._shared_solve = scalarize.shareable(spd_solve_lists)
     return mod
 
 
