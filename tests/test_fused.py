@@ -405,7 +405,6 @@ def test_scalarize_divides_by_a_root_with_one_rsqrt(rng):
     B = 4
     xs, ys = rng.normal(size=(B, 2)), rng.normal(size=(B, 2))
     closed = jax.make_jaxpr(f)(xs[0], ys[0])
-    args = [scalarize.split_batch(jnp.asarray(xs)), scalarize.split_batch(jnp.asarray(ys))]
 
     def run(contract):
         def one(a, b):
