@@ -71,9 +71,10 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
     k_dtype = jnp.int32 if kernel else jnp.arange(1).dtype
     one = lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype)
     x1 = None if xs is None else jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[2:], x.dtype), xs)
-    closed, shapes_out = jax.make_jaxpr(body, return_shape=True)(
-        jax.tree_util.tree_map(one, fixed), jax.tree_util.tree_map(one, carry), x1,
-        jax.ShapeDtypeStruct((), k_dtype))
+    with scalarize.marking(kernel):  # the kernel's step keeps its shareable calls as calls
+        closed, shapes_out = jax.make_jaxpr(body, return_shape=True)(
+            jax.tree_util.tree_map(one, fixed), jax.tree_util.tree_map(one, carry), x1,
+            jax.ShapeDtypeStruct((), k_dtype))
     fixed_leaves = jax.tree_util.tree_leaves(fixed)
     carry_leaves, carry_tree = jax.tree_util.tree_flatten(carry)
     x_leaves = [] if xs is None else jax.tree_util.tree_leaves(xs)

@@ -9,7 +9,6 @@ operations, vectorised over any batch) do the same job in plain fused ops.
 """
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from drsmc_jax import scalarize
@@ -20,21 +19,21 @@ def spd_solve(A, b):
     (n is static and small: the loops unroll at trace time). `A` and `b` may also be
     nested lists of scalars (no stack and slice in between)."""
     n = len(b)
-    # L's diagonal enters only as a divisor, so keep its inverse: one rsqrt a pivot and
-    # products, no square root or division (on a GPU kernel the pivots' chain is the latency)
-    L, r = [[None] * n for _ in range(n)], [None] * n
+    # divisions by the pivots as written: in the GPU kernel scalarize makes them products with
+    # one rsqrt a pivot; here that rewrite cost XLA's CPU loop 30 % (BENCHMARKS.md)
+    L = [[None] * n for _ in range(n)]
     for j in range(n):
         s = A[j][j] - sum((L[j][k] * L[j][k] for k in range(j)), jnp.zeros_like(A[j][j]))
-        r[j] = jax.lax.rsqrt(s)
+        L[j][j] = jnp.sqrt(s)
         for i in range(j + 1, n):
             s = A[i][j] - sum((L[i][k] * L[j][k] for k in range(j)), jnp.zeros_like(A[i][j]))
-            L[i][j] = s * r[j]
+            L[i][j] = s / L[j][j]
     y = [None] * n
     for i in range(n):  # L y = b
-        y[i] = (b[i] - sum((L[i][k] * y[k] for k in range(i)), jnp.zeros_like(b[i]))) * r[i]
+        y[i] = (b[i] - sum((L[i][k] * y[k] for k in range(i)), jnp.zeros_like(b[i]))) / L[i][i]
     x = [None] * n
     for i in reversed(range(n)):  # L^T x = y
-        x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, n)), jnp.zeros_like(b[i]))) * r[i]
+        x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, n)), jnp.zeros_like(b[i]))) / L[i][i]
     return jnp.stack(x)
 
 

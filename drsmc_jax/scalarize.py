@@ -53,6 +53,7 @@ class _State(threading.local):
         self.roots = {}  # id -> (sqrt(x), x, 1 / sqrt(x) or None), while contracting
         self.intrinsics = {}
         self.sharing = False
+        self.marking = False
 
 
 _ctx = _State()
@@ -75,12 +76,31 @@ SHARED = "shared__"  # name prefix of a call `evaluate` may run once for two cal
 
 
 def shareable(fn):
-    """fn as a jitted call whose sites `evaluate` may pair inside `sharing` (fn's inputs
-    and outputs: arrays, or nested lists of scalars)."""
+    """fn as a jitted call whose sites `evaluate` may pair inside `sharing`, where traced
+    inside `marking` (a kernel's step); elsewhere fn itself, inlined (fn's inputs and
+    outputs: arrays, or nested lists of scalars)."""
     def call(*args):
         return fn(*args)
     call.__name__ = call.__qualname__ = SHARED + fn.__name__
-    return jax.jit(call)
+    jitted = jax.jit(call)
+
+    def site(*args):
+        return jitted(*args) if _ctx.marking else fn(*args)
+    site.__name__ = fn.__name__
+    return site
+
+
+@contextlib.contextmanager
+def marking(on: bool = True):
+    """Within this block, `shareable` functions trace as calls that `sharing` can pair. Only
+    for a kernel's step: in XLA's CPU loop a call boundary around the solve cost 0.67x
+    (BENCHMARKS.md)."""
+    old = _ctx.marking
+    _ctx.marking = on
+    try:
+        yield
+    finally:
+        _ctx.marking = old
 
 
 @contextlib.contextmanager

@@ -471,7 +471,10 @@ def test_scalarize_runs_two_calls_of_a_shareable_function_as_one(rng, how):
     B = 4
     xs, zs = (jnp.asarray(rng.normal(size=(B, 2))) for _ in range(2))
     ys = jnp.asarray(rng.normal(size=(B,)))
-    closed = jax.make_jaxpr(f)(xs[0], ys[0], zs[0])
+    plain = jax.make_jaxpr(lambda *a: f(*a))(xs[0], ys[0], zs[0])  # its own function: make_jaxpr caches
+    assert not any(e.primitive.name in ("pjit", "jit") for e in plain.jaxpr.eqns)
+    with scalarize.marking():  # as a kernel's step is traced: the calls stay calls
+        closed = jax.make_jaxpr(f)(xs[0], ys[0], zs[0])
 
     def run(on):
         def one(x, y, z):
