@@ -197,8 +197,9 @@ PAIR = "lanes"
 
 # A barrier at each step of the kernel: a program's warps then run the same code at the same
 # time, so the multiprocessor fetches the long step's instructions once for all of them
-# rather than once a warp (a guess for the full GPU, where 8 warps share a multiprocessor and
-# run at 11-16 % of its issue rate, BENCHMARKS.md). Off until timed (tools/fused_check.py --sync).
+# rather than once a warp (a guess for the full GPU: at batch 32768, 8 warps a multiprocessor,
+# an H200 ran PID and DRSMC at about 11 and 14 % of the issue estimate, BENCHMARKS.md). Off
+# until timed (tools/fused_check.py --sync).
 SYNC_WARPS = False
 
 
