@@ -85,7 +85,8 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
     n_c = sum(int(np.prod(s)) for s, _ in c_kinds)
 
     # the kernel contracts multiply-adds (the interpreter as a * b + c: the same numbers as
-    # the XLA loop, through the same code path)
+    # the XLA loop, through the same code path) and divides by a root with one rsqrt (the
+    # GPU kernel only: the interpreter keeps the XLA loop's numbers bit for bit)
     fma = {"pallas": _fma_ptx, "interpret": lambda a, b, c: a * b + c}.get(mode)
     def setting(given, default):  # True, False, or "auto": below SMALL_BATCH rollouts
         v = default if given is None else given
@@ -101,7 +102,8 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
 
     def one_step(fixed_objs, c_vecs, x_vecs, k, batch_shape):
         kk = scalarize.pack([k], ())
-        with scalarize.contracting(fma), scalarize.intrinsics(own), scalarize.sharing(pair):
+        with scalarize.contracting(fma, rsqrt=mode == "pallas"), scalarize.intrinsics(own), \
+                scalarize.sharing(pair):
             outs = scalarize.evaluate(closed.jaxpr, closed.consts,
                                       fixed_objs + _objs(c_vecs, c_kinds) + _objs(x_vecs, x_kinds) + [kk])
         vecs = []

@@ -50,7 +50,7 @@ class _State(threading.local):
     def __init__(self):
         self.fma = None
         self.products = {}
-        self.roots = {}  # id -> (sqrt(x), x, 1 / sqrt(x) or None), while contracting
+        self.roots = None  # id -> [sqrt(x), x, rsqrt(x) or None], while contracting with rsqrt
         self.intrinsics = {}
         self.sharing = False
         self.marking = False
@@ -123,16 +123,16 @@ def sharing(on: bool | str = True):
 
 
 @contextlib.contextmanager
-def contracting(fma):
+def contracting(fma, rsqrt: bool = False):
     """Within this block, an add or subtract of a vector product `a * b` made here
     becomes fma(a, b, c): one rounding and one instruction where the target has FMA
     (Triton keeps multiply and add apart, as `mul.rn` / `add.rn`). The product, if
-    nothing else reads it, is dead code for the compiler. Divisions by a vector sqrt(x)
-    made here become products with one rsqrt(x) (the Cholesky pivots: in the kernel one
-    special-function call for a root and its divisions; in XLA's CPU loop the same rewrite
-    in the source cost 30 %, BENCHMARKS.md, so it lives here)."""
+    nothing else reads it, is dead code for the compiler. With `rsqrt`, divisions by a
+    vector sqrt(x) made here become products with one rsqrt(x) (the Cholesky pivots: in the
+    GPU kernel one special-function call for a root and its divisions; in XLA's CPU loop the
+    same rewrite in the source cost 30 %, BENCHMARKS.md, so it lives here)."""
     old = _ctx.fma, _ctx.products, _ctx.roots
-    _ctx.fma, _ctx.products, _ctx.roots = fma, {}, {}
+    _ctx.fma, _ctx.products, _ctx.roots = fma, {}, ({} if rsqrt else None)
     try:
         yield
     finally:
@@ -231,7 +231,7 @@ def _bind_elementwise(prim, avals_in, aval_out, elems, params):
             return a
     elif name == "div" and is_const(elems[1]) and elems[1] == 1:
         return elems[0]
-    if name == "div" and _ctx.fma is not None and not is_const(elems[1]):
+    if name == "div" and _ctx.roots is not None and not is_const(elems[1]):
         hit = _ctx.roots.get(id(elems[1]))
         if hit is not None and hit[0] is elems[1]:  # a / sqrt(x) as a * rsqrt(x), rsqrt once
             if hit[2] is None:
@@ -253,7 +253,7 @@ def _bind_elementwise(prim, avals_in, aval_out, elems, params):
     out = prim.bind(*args, **params)
     if name == "mul" and _ctx.fma is not None:
         _ctx.products[id(out)] = (out, args[0], args[1])
-    if name == "sqrt" and _ctx.fma is not None:
+    if name == "sqrt" and _ctx.roots is not None:
         _ctx.roots[id(out)] = [out, args[0], None]
     return out
 

@@ -395,9 +395,10 @@ def test_scalarize_contracts_multiply_adds(rng):
 
 
 def test_scalarize_divides_by_a_root_with_one_rsqrt(rng):
-    """Inside `contracting`, divisions by one sqrt(x) become products with one rsqrt(x) (the
-    solve's pivots: one special-function call instead of a root and a division each); the
-    values agree to round-off; outside the block the code is as written."""
+    """Inside `contracting` with rsqrt (the GPU kernel), divisions by one sqrt(x) become
+    products with one rsqrt(x) (the solve's pivots: one special-function call instead of a
+    root and a division each); the values agree to round-off; without it (the interpreter,
+    whose numbers are the XLA loop's) and outside the block the code is as written."""
     def f(x, y):
         r = jnp.sqrt(x[0] * x[0] + 1.0)
         return y[0] / r, y[1] / r + x[1], r, x[1] / y[1]
@@ -406,14 +407,15 @@ def test_scalarize_divides_by_a_root_with_one_rsqrt(rng):
     xs, ys = rng.normal(size=(B, 2)), rng.normal(size=(B, 2))
     closed = jax.make_jaxpr(f)(xs[0], ys[0])
 
-    def run(contract):
+    def run(contract, rsqrt=True):
         def one(a, b):
-            with scalarize.contracting(lambda p, q, c: p * q + c) if contract else contextlib.nullcontext():
+            with scalarize.contracting(lambda p, q, c: p * q + c, rsqrt) if contract else contextlib.nullcontext():
                 outs = scalarize.evaluate(closed.jaxpr, closed.consts, [scalarize.split_batch(a), scalarize.split_batch(b)])
             return [scalarize.vectors(o, (B,), a.dtype)[0] for o in outs]
         prims = collections.Counter(e.primitive.name for e in jax.make_jaxpr(one)(jnp.asarray(xs), jnp.asarray(ys)).jaxpr.eqns)
         return [np.asarray(v) for v in one(jnp.asarray(xs), jnp.asarray(ys))], prims
     (got, prims), (ref, prims0) = run(True), run(False)
+    assert (run(True, rsqrt=False)[1]["rsqrt"], run(True, rsqrt=False)[1]["div"]) == (0, 3)
     for a, b in zip(got, ref):
         np.testing.assert_allclose(a, b, rtol=1e-14)
     np.testing.assert_allclose(ref[0], ys[:, 0] / np.sqrt(xs[:, 0] ** 2 + 1), rtol=1e-14)
