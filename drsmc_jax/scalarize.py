@@ -93,8 +93,9 @@ def shareable(fn):
 @contextlib.contextmanager
 def marking(on: bool = True):
     """Within this block, `shareable` functions trace as calls that `sharing` can pair. Only
-    for a kernel's step: in XLA's CPU loop a call boundary around the solve cost 0.67x
-    (BENCHMARKS.md)."""
+    for a kernel's step: elsewhere XLA sees the code as it was before these calls existed
+    (the call boundary's own cost on the CPU was not measured apart: the 0.67x once blamed
+    on it came from the rsqrt source, BENCHMARKS.md)."""
     old = _ctx.marking
     _ctx.marking = on
     try:
@@ -323,7 +324,7 @@ def _inputs_cone(eqns, producer, n, m, env, done):
     """The eqns between n and m that eqn m's inputs wait for (in order), when none of them
     reads eqn n's outputs or is a shareable call not yet computed (`done` holds those paired
     already): running them first makes the two calls pairable. None otherwise."""
-    first = set(v for v in eqns[n].outvars)
+    first = set(eqns[n].outvars)
     need, todo = set(), [v for v in eqns[m].invars if not isinstance(v, jcore.Literal)]
     while todo:
         v = todo.pop()
