@@ -93,7 +93,9 @@ def test_reproduce_writes_the_folder_and_its_report_comes_from_the_run(tmp_path,
     assert "Wall time of this invocation, which resumed an earlier one" in (tmp_path / "report.md").read_text()
 
 
-def test_reproduce_refuses_missing_gains_and_bad_lists(tmp_path, capsys):
+def test_reproduce_refuses_missing_gains_and_bad_lists(tmp_path, capsys, monkeypatch):
+    # refused before the twin's log and network are made (minutes on a CPU)
+    monkeypatch.setattr(reproduce, "actuation_net", lambda *a, **k: pytest.fail("made the network first"))
     with pytest.raises(SystemExit):
         reproduce.main(["--out", str(tmp_path), "--skip-tune", "--seeds", "0"])
     assert "--skip-tune but no gains" in capsys.readouterr().err

@@ -448,6 +448,12 @@ def main(argv=None):
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     timings = {}
+    if args.skip_tune:  # before the twin's log and network: a missing file fails in seconds
+        tnames = ["tune"] + ([] if args.skip_actuator else ["tune_net"])
+        missing = [str(out / t / f"seed{s}" / f"{n}.json") for t in tnames for s in args.seed_list
+                   for n in NAMES if not (out / t / f"seed{s}" / f"{n}.json").is_file()]
+        if missing:
+            fail(f"--skip-tune but no gains at {missing}; run without --skip-tune first")
     net = None
     if not args.skip_actuator:  # first: the robot's gains are tuned through it
         t0 = time.perf_counter()
@@ -465,11 +471,8 @@ def main(argv=None):
         gains[label], gain_paths[label] = {}, {}
         for s in args.seed_list:
             tdir = out / tname / f"seed{s}"
-            if args.skip_tune:
+            if args.skip_tune:  # checked above
                 paths = {n: tdir / f"{n}.json" for n in NAMES}
-                missing = [str(p) for p in paths.values() if not p.is_file()]
-                if missing:
-                    fail(f"--skip-tune but no gains at {missing}; run without --skip-tune first")
             else:
                 paths = tune_seed(args, cfg, arm, sharding, s, tdir, act, act_id)
             gains[label][s] = load_all(arm, paths)
