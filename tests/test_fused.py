@@ -414,8 +414,8 @@ def test_scalarize_divides_by_a_root_with_one_rsqrt(rng):
             return [scalarize.vectors(o, (B,), a.dtype)[0] for o in outs]
         prims = collections.Counter(e.primitive.name for e in jax.make_jaxpr(one)(jnp.asarray(xs), jnp.asarray(ys)).jaxpr.eqns)
         return [np.asarray(v) for v in one(jnp.asarray(xs), jnp.asarray(ys))], prims
-    (got, prims), (ref, prims0) = run(True), run(False)
-    assert (run(True, rsqrt=False)[1]["rsqrt"], run(True, rsqrt=False)[1]["div"]) == (0, 3)
+    (got, prims), (ref, prims0), (_, prims_off) = run(True), run(False), run(True, rsqrt=False)
+    assert (prims_off["rsqrt"], prims_off["div"]) == (0, 3)
     for a, b in zip(got, ref):
         np.testing.assert_allclose(a, b, rtol=1e-14)
     np.testing.assert_allclose(ref[0], ys[:, 0] / np.sqrt(xs[:, 0] ** 2 + 1), rtol=1e-14)

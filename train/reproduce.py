@@ -102,6 +102,11 @@ def parse(argv):
 
 
 # ----------------------------------------------------------------------------- tuning
+def gain_files(folder: pathlib.Path) -> dict:
+    """The four controllers' gains files in one tuning seed's folder."""
+    return {n: folder / f"{n}.json" for n in NAMES}
+
+
 def tune_seed(args, cfg, arm, sharding, seed: int, out: pathlib.Path, actuator=None, actuator_id: str = "") -> dict:
     """The four pipelines for one tuning seed (`actuator` in the loop, default ideal); a
     controller whose final gains exist is kept when resuming, an interrupted stage
@@ -111,7 +116,7 @@ def tune_seed(args, cfg, arm, sharding, seed: int, out: pathlib.Path, actuator=N
     settings = tune.settings_from_config(cfg_s)
     a = copy.copy(args)
     a.out = str(out)
-    paths = {n: out / f"{n}.json" for n in NAMES}
+    paths = gain_files(out)
     todo = [n for n in NAMES if not (args.resume and paths[n].is_file())]
     for name, nxt in zip(todo, todo[1:] + [None]):  # the next one's programs compile meanwhile
         r = pipeline.run_one(a, cfg_s, arm, settings, sharding, name, actuator, actuator_id, then=nxt)
@@ -450,8 +455,8 @@ def main(argv=None):
     timings = {}
     if args.skip_tune:  # before the twin's log and network: a missing file fails in seconds
         tnames = ["tune"] + ([] if args.skip_actuator else ["tune_net"])
-        missing = [str(out / t / f"seed{s}" / f"{n}.json") for t in tnames for s in args.seed_list
-                   for n in NAMES if not (out / t / f"seed{s}" / f"{n}.json").is_file()]
+        missing = [str(p) for t in tnames for s in args.seed_list
+                   for p in gain_files(out / t / f"seed{s}").values() if not p.is_file()]
         if missing:
             fail(f"--skip-tune but no gains at {missing}; run without --skip-tune first")
     net = None
@@ -472,7 +477,7 @@ def main(argv=None):
         for s in args.seed_list:
             tdir = out / tname / f"seed{s}"
             if args.skip_tune:  # checked above
-                paths = {n: tdir / f"{n}.json" for n in NAMES}
+                paths = gain_files(tdir)
             else:
                 paths = tune_seed(args, cfg, arm, sharding, s, tdir, act, act_id)
             gains[label][s] = load_all(arm, paths)
