@@ -453,26 +453,25 @@ def main(argv=None):
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     timings = {}
+    # simulation tables: gains tuned with the ideal actuator; hardware-twin tables: gains tuned
+    # with the network learned from the twin's logs in the loop (Sec. 3.2, as for the robot)
+    variants = [("ideal", "tune", "gains")] + ([] if args.skip_actuator else [("network", "tune_net", "gains_net")])
     if args.skip_tune:  # before the twin's log and network: a missing file fails in seconds
-        tnames = ["tune"] + ([] if args.skip_actuator else ["tune_net"])
-        missing = [str(p) for t in tnames for s in args.seed_list
-                   for p in gain_files(out / t / f"seed{s}").values() if not p.is_file()]
+        missing = [str(p) for _, tname, _ in variants for s in args.seed_list
+                   for p in gain_files(out / tname / f"seed{s}").values() if not p.is_file()]
         if missing:
             fail(f"--skip-tune but no gains at {missing}; run without --skip-tune first")
     net = None
+    actuators = {"ideal": (None, "")}
     if not args.skip_actuator:  # first: the robot's gains are tuned through it
         t0 = time.perf_counter()
         net = actuation_net(args, cfg, out)
         timings["actuation_net_s"] = time.perf_counter() - t0
-    # simulation tables: gains tuned with the ideal actuator; hardware-twin tables: gains tuned
-    # with the network learned from the twin's logs in the loop (Sec. 3.2, as for the robot)
-    variants = [("ideal", "tune", "gains", None, "")]
-    if net is not None:
-        act, act_id = tuning_cli.load_actuator(net, arm)
-        variants.append(("network", "tune_net", "gains_net", act, act_id))
+        actuators["network"] = tuning_cli.load_actuator(net, arm)
     gains, gain_paths = {}, {}
     t0 = time.perf_counter()
-    for label, tname, gname, act, act_id in variants:
+    for label, tname, gname in variants:
+        act, act_id = actuators[label]
         gains[label], gain_paths[label] = {}, {}
         for s in args.seed_list:
             tdir = out / tname / f"seed{s}"
