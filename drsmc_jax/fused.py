@@ -410,7 +410,7 @@ def _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds
 
 
 def make_batched(arm, controller, horizon: int, *, sensor, reducer: loop.Reducer | None = None,
-                 record=(), actuator=None, q_bound: float = 2 * np.pi, dq_bound: float = 50.0,
+                 record=(), actuator=None, q_bound: float = loop.Q_BOUND, dq_bound: float = loop.DQ_BOUND,
                  mode: str = "auto", block: int | None = None, num_warps: int | None = None,
                  hw_math: bool | str | None = None, share_calls: bool | str | None = None):
     """`run(params, scenario)` for a batch: every leaf of params and scenario has the batch

@@ -45,6 +45,8 @@ class Trace(NamedTuple):
 
 
 ALL_FIELDS = ("q", "dq", "q_meas", "q_ref", "q_law", "dq_law", "tau_cmd", "tau", "dist", "aux")
+# divergence bounds of every loop (make_rollout, fused.make_batched): max |q - q0| [rad], max |dq| [rad/s]
+Q_BOUND, DQ_BOUND = 2 * np.pi, 50.0
 
 
 class Reducer(NamedTuple):
@@ -100,8 +102,8 @@ def _make_step(arm, controller, sensor, actuator, q_bound, dq_bound, mjx_model):
 
 def make_rollout(arm: Arm, controller: Controller, horizon: int, *,
                  sensor: SensorConfig | sensor_lib.Sensor, actuator: actuator_lib.Actuator | None = None,
-                 record: Sequence[str] = ALL_FIELDS, q_bound: float = 2 * np.pi,
-                 dq_bound: float = 50.0, mjx_model=None, reducer: Reducer | None = None,
+                 record: Sequence[str] = ALL_FIELDS, q_bound: float = Q_BOUND,
+                 dq_bound: float = DQ_BOUND, mjx_model=None, reducer: Reducer | None = None,
                  checkpoint: bool = False, unroll: int = 1):
     """Build `run(params, scenario) -> Trace` for `horizon` control steps.
 
