@@ -20,13 +20,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from drsmc_jax import config as cfglib
-from drsmc_jax import controllers, loop, objectives, signals, tune
+from drsmc_jax import controllers, loop, objectives, tune
 from train import bench
 
 
 def rollout_ahead(arm, ctrl, sensor, reducer, horizon: int, chunk: int):
     """make_rollout(..., reducer=) with the noise drawn ahead: all of it (chunk 0) or per chunk."""
-    init, step, sens = loop._make_step(arm, ctrl, sensor, None, 2 * np.pi, 50.0, None)
+    init, step, sens = loop._make_step(arm, ctrl, sensor, None, loop.Q_BOUND, loop.DQ_BOUND, None)
 
     def run(params, sc):
         def body(carry, x):
@@ -66,10 +66,7 @@ def main():
     sensor = cfglib.sensor_from_config(cfg)
     law_w = tune.settings_from_config(cfg).law_w
     B, T = a.batch, a.horizon
-    refs = signals.random_references(jax.random.PRNGKey(1), B, arm.nj, *bench.BENCH_REFS)
-    dist = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), signals.no_disturbance(arm.nj))
-    sc = loop.Scenario(refs._replace(offset=refs.offset + q0), dist, jax.random.split(jax.random.PRNGKey(0), B),
-                       jnp.broadcast_to(q0, (B, arm.nj)))
+    sc = bench.bench_scenarios(arm, q0, B)
     print(f"device {jax.devices()[0].platform}, jax {jax.__version__}, batch {B}, horizon {T}")
     for name in a.controllers.split(","):
         ctrl = controllers.make(name, arm)

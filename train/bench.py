@@ -156,6 +156,15 @@ def _mb(b):
 BENCH_REFS = ((10.0, 25.0), (0.25, 1.5), ("square", "sine", "triangle", "smooth_step"))
 
 
+def bench_scenarios(arm, q0, batch: int) -> Scenario:
+    """The benchmarks' batch: random training references about q0, no disturbance, fixed keys."""
+    keys = jax.random.split(jax.random.PRNGKey(0), batch)
+    refs = signals.random_references(jax.random.PRNGKey(1), batch, arm.nj, *BENCH_REFS)
+    refs = refs._replace(offset=refs.offset + q0)
+    dist = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), signals.no_disturbance(arm.nj))
+    return Scenario(refs, dist, keys, jnp.broadcast_to(q0, (batch, arm.nj)))
+
+
 def bench_closed_loop(arm, ctrl, params, q0, batch: int, horizon: int, sensor, repeats: int = 3, actuator=None,
                       unroll: int = 1, detail: dict | None = None, loop: str = "scan", law_w=None):
     """Steps/s of `batch` rollouts reducing J_e (the GA's work): loop "scan" is the vmapped
@@ -167,11 +176,7 @@ def bench_closed_loop(arm, ctrl, params, q0, batch: int, horizon: int, sensor, r
     else:
         run = make_rollout(arm, ctrl, horizon, sensor=sensor, reducer=red, actuator=actuator, unroll=unroll)
         f = jax.jit(jax.vmap(run, in_axes=(None, 0)))
-    keys = jax.random.split(jax.random.PRNGKey(0), batch)
-    refs = signals.random_references(jax.random.PRNGKey(1), batch, arm.nj, *BENCH_REFS)
-    refs = refs._replace(offset=refs.offset + q0)
-    dist = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), signals.no_disturbance(arm.nj))
-    sc = Scenario(refs, dist, keys, jnp.broadcast_to(q0, (batch, arm.nj)))
+    sc = bench_scenarios(arm, q0, batch)
     t0 = time.perf_counter()
     lowered = f.lower(params, sc)
     compiled = lowered.compile()
