@@ -179,7 +179,22 @@ def _ptx_unary(op):
 HW_MATH = "auto"
 KERNEL_NAME = "drsmc_fused_loop"  # the GPU kernel's name, for profilers (tools/device_profile.sh)
 SMALL_BATCH = 16384  # below: 32 rollouts a program on one warp, and the hardware sines
-_HW_MATH = {"sin": _ptx_unary("sin.approx.f32"), "cos": _ptx_unary("cos.approx.f32")}
+def _expm1_via(ex2):
+    """expm1 as ex2(x log2 e) - 1, `ex2` the special-function unit's 2^x (ex2.approx: relative
+    error about 2^-22), for the actuation network's ELU, whose inputs are <= 0 there: absolute
+    error about 1e-7 near 0, float32's own spacing at 1. libdevice's expm1f is some 25
+    instructions with branches, and the network calls it 64 times a joint each step."""
+    def f(x, dtype):
+        y = ex2(x * jnp.asarray(np.log2(np.e), x.dtype), dtype)
+        return None if y is None else y - jnp.asarray(1.0, x.dtype)
+    return f
+
+
+# With the actuation network in the loop the ELU's expm1 goes there too. Offline sm_90 (PID,
+# batch 1600, session 35): the step loop 23,983 -> 11,560 instructions (375 -> 181 KiB), issue
+# estimate 30.6 -> 8.1 us; not yet timed on a device (PID with the network was 72 us a step).
+_HW_MATH = {"sin": _ptx_unary("sin.approx.f32"), "cos": _ptx_unary("cos.approx.f32"),
+            "expm1": _expm1_via(_ptx_unary("ex2.approx.ftz.f32"))}
 
 
 # The kernel runs the plant's and the nominal model's dynamics (DRSMC, SMC) as one piece of code

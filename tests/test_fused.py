@@ -181,6 +181,39 @@ def test_kernel_takes_the_hardware_sines_below_the_small_batch_bound(cfg, setup,
     assert lowered(hw_math=False) == 0
 
 
+def _tiny_net(a, std=10.0):
+    from drsmc_jax import actuation_net as an
+    return an.ActuationNet(an.init_params(jax.random.PRNGKey(0), a.nj), an.Norm(
+        jnp.zeros((a.nj, 2 * an.HISTORY)), std * jnp.ones((a.nj, 2 * an.HISTORY)), jnp.zeros(a.nj), jnp.ones(a.nj)),
+        an.HISTORY, 1.0 / a.dt, a.joint_names)
+
+
+def test_kernel_takes_the_hardware_exp_for_the_network(cfg, setup, monkeypatch):
+    """With the actuation network in the loop, HW_MATH also routes the ELU's expm1 (64 calls a
+    joint each step) to the special-function unit; float64 keeps libdevice's."""
+    from drsmc_jax import actuation_net as an
+    arms, sc, red, sensor = setup
+    a = arms["fused"]
+    c = controllers.make("pid", a)
+    p = _batched_gains(cfg, c, a, sc.q0.shape[0])
+    calls = []
+    own = dict(fused._HW_MATH, expm1=lambda x, dtype: calls.append(dtype))  # None: lowered as before
+    monkeypatch.setattr(fused, "_HW_MATH", own)
+    act = an.mlp_actuator(_tiny_net(a), a.rated_torque)
+    jax.jit(fused.make_batched(a, c, 3, sensor=sensor, reducer=red, actuator=act, mode="pallas", hw_math=True)).trace(
+        p, sc).lower(lowering_platforms=("cuda",))
+    assert len(calls) == a.nj * sum(an.HIDDEN)  # every ELU of every joint, traced once for the loop
+    assert fused._HW_MATH["expm1"](jnp.zeros(4), jnp.float64) is None
+
+
+def test_hardware_expm1_formula(rng):
+    """The kernel's expm1 with exp2 in place of ex2.approx: float32's accuracy on the ELU's
+    inputs (x <= 0), so what is left is the hardware's own 2^-22."""
+    x = jnp.asarray(np.concatenate([-np.logspace(-8, 1.5, 400), [0.0]]), jnp.float32)
+    got = fused._expm1_via(lambda v, dtype: jnp.exp2(v))(x, jnp.float32)
+    np.testing.assert_allclose(np.asarray(got), np.expm1(np.asarray(x, np.float64)), rtol=0, atol=2e-7)
+
+
 def test_kernel_records_fields_in_the_interpreter(cfg, setup):
     """The kernel's per-step stores (the ESO stage's recorded excitation), a batch that
     does not fill its last block, against the XLA loop of the same body."""
@@ -215,10 +248,7 @@ def test_network_actuator_in_the_fused_loop(cfg, setup):
     a = arms["fused"]
     n = 60
     red = objectives.law_reducer(a.dt, n, tune.settings_from_config(cfg).law_w, u_scale=np.asarray(a.rated_torque))
-    net = an.ActuationNet(an.init_params(jax.random.PRNGKey(0), a.nj), an.Norm(
-        jnp.zeros((a.nj, 2 * an.HISTORY)), 10 * jnp.ones((a.nj, 2 * an.HISTORY)), jnp.zeros(a.nj), jnp.ones(a.nj)),
-        an.HISTORY, 1.0 / a.dt, a.joint_names)
-    act = an.mlp_actuator(net, a.rated_torque)
+    act = an.mlp_actuator(_tiny_net(a), a.rated_torque)
     c = controllers.make("pid", a)
     p = _batched_gains(cfg, c, a, sc.q0.shape[0])
     (J0, _), d0 = jax.jit(jax.vmap(loop.make_rollout(a, c, n, sensor=sensor, reducer=red, actuator=act)))(p, sc)

@@ -141,6 +141,8 @@ def main():
     ap.add_argument("--pair", default=None, choices=("lanes", "loop"),
                     help="how paired calls run (fused.PAIR; default its own)")
     ap.add_argument("--fhan-apart", action="store_true", help="the TD's two fhan calls apart (td.SHARE_FHAN off)")
+    ap.add_argument("--actuator", default="ideal", choices=("ideal", "mlp"),
+                    help="mlp: an actuation network (actuation_net's shape, random weights) in the loop")
     args = ap.parse_args()
     got = _capture_triton()
     from drsmc_jax import config as cfglib, controllers, fused, objectives, tune
@@ -159,17 +161,25 @@ def main():
     sc = tune.sample_scenarios(jax.random.PRNGKey(0), B, arm0, cfglib.q0_from_config(cfg, arm0), st.train, T * arm0.dt)
     red = objectives.law_reducer(arm0.dt, T, st.law_w, u_scale=np.asarray(arm0.rated_torque))
     arm = resolve_backend(arm0, "fused")
+    act = None
+    if args.actuator == "mlp":
+        from drsmc_jax import actuation_net as an
+        nj, H = arm.nj, an.HISTORY
+        norm = an.Norm(jnp.zeros((nj, 2 * H)), jnp.ones((nj, 2 * H)), jnp.zeros(nj), jnp.ones(nj))
+        net = an.ActuationNet(an.init_params(jax.random.PRNGKey(0), nj), norm, H, 1000.0,
+                              tuple(f"j{i}" for i in range(nj)))
+        act = an.mlp_actuator(net, arm.rated_torque)
     out = args.keep or tempfile.mkdtemp()
     os.makedirs(out, exist_ok=True)
     print(f"sm_90, batch {B}, horizon {T}, block {args.block or 'default'}, chunk {fused.CHUNK}, "
-          f"{'hardware' if args.hw_math else 'libdevice'} sin/cos, "
+          f"{'hardware' if args.hw_math else 'libdevice'} sin/cos, actuator {args.actuator}, "
           f"dynamics {'apart' if args.apart else 'paired on ' + fused.PAIR}{', fhan apart' if args.fhan_apart else ''}, "
           f"jax {jax.__version__}")
     for name in args.controllers.split(","):
         c = controllers.make(name, arm)
         p = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), cfglib.default_gains(cfg, c, arm.nj, arm))
         run = jax.jit(fused.make_batched(arm, c, T, sensor=cfglib.sensor_from_config(cfg), reducer=red,
-                                         mode="pallas", block=args.block))
+                                         actuator=act, mode="pallas", block=args.block))
         del got[:]
         t0 = time.perf_counter()
         run.trace(p, sc).lower(lowering_platforms=("cuda",))
