@@ -1,4 +1,5 @@
 """Objectives against NumPy references; the tuning stages on tiny budgets; resume; refinement."""
+import dataclasses
 import json
 from typing import NamedTuple
 
@@ -313,6 +314,36 @@ def test_relative_law_score_is_each_draws_j_e_over_the_starts(arm):
     np.testing.assert_allclose(stages["relative"].evaluate(params), st.evaluate(params), rtol=1e-6)
     with pytest.raises(cfglib.ConfigError, match="tune\\.law_train_score"):
         tune.settings_from_config(cfglib.load_config(overrides=["tune.law_train_score=median"]))
+
+
+def test_stages_in_one_run_share_their_scoring_programs(arm, monkeypatch):
+    """Inside shared_scorers() a second law stage with the same scoring inputs (the fine-tune:
+    another table, another base) reuses the first's functions, so jit traces them once; its
+    scores are those of a stage built on its own. A changed scoring input, or a build after the
+    block, gets its own."""
+    from drsmc_jax.tune import stages as st_mod
+    built = []
+    real = st_mod._law_scoring
+    monkeypatch.setattr(st_mod, "_law_scoring", lambda *a: built.append(1) or real(*a))
+    cfg = cfglib.load_config(overrides=TINY + ["tune.horizon_s=0.05"])
+    s = tune.settings_from_config(cfg)
+    fine = tune.joint_bounds(cfg, "pid")
+    with tune.shared_scorers():
+        law = tune.law_stage(arm, cfg, "pid", s)
+        ft = tune.law_stage(arm, cfg, "pid", s, base=cbase.replace(law.base, kp=law.base.law.kp * 1.1),
+                            bounds=fine, table="joint")
+        assert len(built) == 1
+        other = tune.law_stage(arm, cfg, "pid", dataclasses.replace(s, horizon_s=0.04))
+        assert len(built) == 2 and other.evaluate is not law.evaluate
+        traced = len(built)
+    alone = tune.law_stage(arm, cfg, "pid", s, base=ft.base, bounds=fine, table="joint")
+    assert len(built) == traced + 1  # the scope is over
+    params = jax.tree_util.tree_map(lambda v: jnp.asarray(v)[None], cbase.replace(law.base, kd=law.base.law.kd * 0.9))
+    np.testing.assert_array_equal(np.asarray(ft.evaluate(params)), np.asarray(alone.evaluate(params)))
+    genes = jnp.stack([jnp.asarray(tune.encode(ft.space, ft.base))] * s.ga.population)
+    k = jax.random.PRNGKey(5)
+    np.testing.assert_array_equal(np.asarray(ft.fitness(genes, k)), np.asarray(alone.fitness(genes, k)))
+    assert st_mod._SHARED["depth"] == 0 and not st_mod._SHARED["items"]
 
 
 def test_stratified_draws_carry_exactly_the_disturbed_share(arm):

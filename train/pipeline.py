@@ -64,8 +64,9 @@ def main(argv=None):
     cfg, arm, settings, sharding = tuning_cli.setup(args)
     names = controllers.names() if args.controller == "all" else (args.controller,)
     act, act_id = tuning_cli.load_actuator(args.net, arm) if args.net else (None, "")
-    results = {n: run_one(args, cfg, arm, settings, sharding, n, act, act_id, then=nxt)
-               for n, nxt in zip(names, names[1:] + (None,))}
+    with tune.shared_scorers():  # a controller's programs traced ahead serve its own pipeline
+        results = {n: run_one(args, cfg, arm, settings, sharding, n, act, act_id, then=nxt)
+                   for n, nxt in zip(names, names[1:] + (None,))}
     if args.controller == "all":
         for scen in ("square", "disturbance"):
             simulate.compare(cfg, arm, scen, out=args.out, gains_dir=args.out, config_file=args.config,

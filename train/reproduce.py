@@ -470,21 +470,22 @@ def main(argv=None):
         actuators["network"] = tuning_cli.load_actuator(net, arm)
     gains, gain_paths = {}, {}
     t0 = time.perf_counter()
-    for label, tname, gname in variants:
-        act, act_id = actuators[label]
-        gains[label], gain_paths[label] = {}, {}
-        for s in args.seed_list:
-            tdir = out / tname / f"seed{s}"
-            if args.skip_tune:  # checked above
-                paths = gain_files(tdir)
-            else:
-                paths = tune_seed(args, cfg, arm, sharding, s, tdir, act, act_id)
-            gains[label][s] = load_all(arm, paths)
-            gdir = out / gname / f"seed{s}"
-            gdir.mkdir(parents=True, exist_ok=True)
-            for n, p in paths.items():
-                shutil.copyfile(p, gdir / f"{n}.json")
-            gain_paths[label][s] = {n: str(gdir / f"{n}.json") for n in paths}
+    with tune.shared_scorers():  # every seed's stages trace their programs once
+        for label, tname, gname in variants:
+            act, act_id = actuators[label]
+            gains[label], gain_paths[label] = {}, {}
+            for s in args.seed_list:
+                tdir = out / tname / f"seed{s}"
+                if args.skip_tune:  # checked above
+                    paths = gain_files(tdir)
+                else:
+                    paths = tune_seed(args, cfg, arm, sharding, s, tdir, act, act_id)
+                gains[label][s] = load_all(arm, paths)
+                gdir = out / gname / f"seed{s}"
+                gdir.mkdir(parents=True, exist_ok=True)
+                for n, p in paths.items():
+                    shutil.copyfile(p, gdir / f"{n}.json")
+                gain_paths[label][s] = {n: str(gdir / f"{n}.json") for n in paths}
     timings["tuning_s"] = time.perf_counter() - t0
     twin_label = "network" if net is not None else "ideal"
     t0 = time.perf_counter()

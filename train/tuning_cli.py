@@ -88,6 +88,9 @@ def write_result(out, tag: str, controller: str, label: str, arm, cfg, settings,
               f"{settings.ga.population} x {settings.ga.generations} generations, "
               f"{settings.n_scenarios} scenarios/candidate, {sr.seconds:.1f}s, "
               f"{sr.evals_per_s:,.0f} candidate-evaluations/s")
+    if r.seconds:
+        print(f"{tag}: {r.seconds['total']:.1f}s in all: " + ", ".join(
+            f"{k} {v:.1f}s" for k, v in r.seconds.items() if k != "total" and (v > 0 or k != "refine")))
     if label != "J_e":
         print(f"stage objective {label} on the validation scenarios (lower is better):")
         print(summary_table(arm.joint_names, r.J_stage_start, r.J_stage_kept, label))
@@ -120,6 +123,7 @@ def write_result(out, tag: str, controller: str, label: str, arm, cfg, settings,
     meta = {"config": cfg, "seed": settings.seed, "stage": tag, "generations": settings.ga.generations,
             "population": settings.ga.population, "restarts": len(searches),
             "seconds": float(sum(sr.seconds for sr in searches)), "evals_per_s": res.evals_per_s,
+            "stage_seconds": {k: round(float(v), 3) for k, v in r.seconds.items()},
             "tuned_fields": list(stage.space.names), **(extra_meta or {})}
     objective = {"name": label, "per_joint": r.J_stage_kept.tolist(), "default_per_joint": r.J_stage_start.tolist(),
                  "history_best": res.history.tolist(), "refinement": r.refinement,

@@ -16,4 +16,4 @@ from drsmc_jax.tune.search import INIT_KEY, GAResult, flatten, population_shardi
 from drsmc_jax.tune.selection import GuardResult, guard, log_score, select  # noqa: F401
 from drsmc_jax.tune.settings import TrainDist, TuneSettings, sample_scenarios, settings_from_config  # noqa: F401
 from drsmc_jax.tune.space import assemble, boundary_layer_gain, encode, space_for, stage_params  # noqa: F401
-from drsmc_jax.tune.stages import Stage, chunked, distribute, eso_stage, law_stage  # noqa: F401
+from drsmc_jax.tune.stages import Stage, chunked, distribute, eso_stage, law_stage, shared_scorers  # noqa: F401

@@ -7,8 +7,10 @@ FileNotFoundError naming the problem."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import pathlib
 import threading
+import time
 from typing import Callable, NamedTuple
 
 import jax
@@ -23,7 +25,7 @@ from drsmc_jax.tune.search import GAResult, flatten, run_search
 from drsmc_jax.tune.selection import GuardResult, alternatives, guard, ranked, same_genes
 from drsmc_jax.tune.settings import HAS_ESO, TuneSettings
 from drsmc_jax.tune.space import encode, stage_params
-from drsmc_jax.tune.stages import Stage, eso_stage, fixed_batches, law_stage
+from drsmc_jax.tune.stages import Stage, _shared, eso_stage, fixed_batches, law_stage, shared_scorers
 
 START_GENES = " (the start's own genes)"  # suffix of a pick label where the search found nothing better
 
@@ -42,6 +44,7 @@ class TuneResult(NamedTuple):
     refinement: dict | None  # exact check-draw J before / after, steps
     stopped: bool  # stop_after ended the search early (resume from the checkpoint)
     searches: tuple  # every restart's GAResult (search is the first's)
+    seconds: dict = {}  # wall time by phase: search, select, refine, guard (and total)
 
 
 def run_provenance(cfg: dict, arm, start, actuator=None, actuator_id: str = "") -> dict:
@@ -177,7 +180,11 @@ def named_checks(arm, cfg: dict, settings: TuneSettings, controller: str, actuat
     """NamedChecks on settings.guard_scenarios, or None when there are none."""
     if not settings.guard_scenarios:
         return None
-    return NamedChecks(arm, cfg, settings, controller, actuator)
+    # the same checks for every seed of a run (shared_scorers): they read no search seed
+    c = {k: (dict(v, seed=None) if k == "tune" else v) for k, v in cfg.items()}
+    key = ("checks", id(arm), controller, id(actuator), json.dumps(c, sort_keys=True, default=str),
+           repr(dataclasses.replace(settings, seed=0)))
+    return _shared(key, (arm, actuator), lambda: NamedChecks(arm, cfg, settings, controller, actuator))
 
 
 def _one(params):
@@ -215,15 +222,21 @@ def tune(stage: Stage, settings: TuneSettings, *, start, nj: int, closed_loop: C
     seed = encode(stage.space, start)
     name = "GA" if settings.optimizer == "ga" else settings.optimizer.upper()
     candidates, extra, searches, picked, refined = {}, {}, [], [], None
+    secs = dict.fromkeys(("search", "select", "refine", "guard"), 0.0)
+    t_all = time.perf_counter()
     for r in range(settings.restarts):
+        t = time.perf_counter()
         ckpt = restart_checkpoint(checkpoint, r)
         res = run_search(stage, dataclasses.replace(settings, seed=restart_seed(settings.seed, r)), nj=nj,
                          seeds=[seed], ckpt=ckpt, resume=resume and (r == 0 or (ckpt is not None and ckpt.is_file())),
                          progress=progress, fingerprint_extra=fingerprint_extra, stop_after=stop_after,
                          sharding=sharding, provenance=provenance)
         searches.append(res)
+        secs["search"] += time.perf_counter() - t
         if res.generations_run < settings.ga.generations:
-            return TuneResult(start, None, None, None, searches[0], None, True, tuple(searches))
+            return TuneResult(start, None, None, None, searches[0], None, True, tuple(searches),
+                              dict(secs, total=time.perf_counter() - t_all))
+        t = time.perf_counter()
         pool, score = ranked(stage, res, start_genes=seed, rise=settings.val_rise_max)
         genes = pool[0]
         tag = "" if r == 0 else f"restart {r + 1} "  # restart 1's labels are the plain run's
@@ -235,7 +248,11 @@ def tune(stage: Stage, settings: TuneSettings, *, start, nj: int, closed_loop: C
             picked.append(genes)
             candidates[pick] = start if at_start else stage_params(stage, genes)
             if settings.refine_steps > 0:
+                secs["select"] += time.perf_counter() - t
+                t = time.perf_counter()
                 g2, l0, l1 = refine(stage, genes, settings, progress=progress)
+                secs["refine"] += time.perf_counter() - t
+                t = time.perf_counter()
                 if refined is None:  # the first restart's, as reported
                     refined = {"check_before_per_joint": l0.tolist(), "check_after_per_joint": l1.tolist(),
                                "steps": settings.refine_steps}
@@ -243,6 +260,8 @@ def tune(stage: Stage, settings: TuneSettings, *, start, nj: int, closed_loop: C
         if checks is not None:  # the named rows rank sets differently from the draws: score more of them
             extra.update({tag + k: stage_params(stage, v) for k, v in alternatives(
                 pool, score, seed, genes, n=settings.guard_pool, shrinks=settings.guard_shrinks).items()})
+        secs["select"] += time.perf_counter() - t
+    t = time.perf_counter()
     evaluate = closed_loop or stage.evaluate
     g = guard(evaluate, start, candidates, mix_fields=stage.space.names, checks=checks, extra=extra or None,
               rise_max=settings.guard_rise_max, val_rise=settings.val_rise_max)
@@ -250,7 +269,9 @@ def tune(stage: Stage, settings: TuneSettings, *, start, nj: int, closed_loop: C
         J0, J1 = g.J_start, g.J_kept
     else:
         J0, J1 = (np.asarray(stage.evaluate(_one(p)))[0] for p in (start, g.params))
-    return TuneResult(g.params, g, J0, J1, searches[0], refined, False, tuple(searches))
+    secs["guard"] = time.perf_counter() - t
+    return TuneResult(g.params, g, J0, J1, searches[0], refined, False, tuple(searches),
+                      dict(secs, total=time.perf_counter() - t_all))
 
 
 def checkpoint_path(checkpoint_dir, tag: str) -> pathlib.Path | None:
@@ -314,6 +335,14 @@ def pipeline(arm, cfg: dict, controller: str, settings: TuneSettings, *, start=N
     from it and the others start. `then`: the controller whose pipeline runs next (as in
     `--controller all`), whose programs compile ahead beside this one's (ahead_tasks).
     Returns {tag: TuneResult}; tags "<c>_eso", "<c>_law", "<c>"."""
+    with shared_scorers():  # the stages and the runs ahead share their scoring programs' traces
+        return _pipeline(arm, cfg, controller, settings, start=start, sharding=sharding, actuator=actuator,
+                         actuator_id=actuator_id, checkpoint_dir=checkpoint_dir, resume=resume, progress=progress,
+                         on_stage=on_stage, then=then)
+
+
+def _pipeline(arm, cfg, controller, settings, *, start, sharding, actuator, actuator_id, checkpoint_dir, resume,
+              progress, on_stage, then) -> dict:
     base = _start(arm, cfg, controller, start)
     plan = _plan(arm, cfg, controller, settings, sharding, actuator)
     checks = named_checks(arm, cfg, settings, controller, actuator)  # compiled once for all stages

@@ -12,7 +12,9 @@ every generation; J_e is accumulated inside the scan.
 """
 from __future__ import annotations
 
+import contextlib
 import functools
+import threading
 from typing import Callable, NamedTuple
 
 import jax
@@ -91,6 +93,47 @@ def fixed_batches(params, size: int = EVAL_BATCH):
     return P, [jax.tree_util.tree_map(lambda v: v[i:i + size], padded) for i in range(0, n, size)]
 
 
+# Scorers shared by the stages of one run. Every stage used to build its closures anew, so jit
+# traced each program again even where the compilation cache then read its compile back: a
+# DRSMC pipeline traced the law's closed-loop scorer three times (the ESO stage's guard, the law
+# stage, the fine-tune), 4-9 s each on the 2-core CPU. Inside `shared_scorers()` a law stage
+# with the same arm, controller, actuator and scoring settings reuses the first one's functions,
+# and jit its traces. Scoped, not global: a test that changes a module's setting between two
+# builds gets its own trace.
+_SHARED = {"depth": 0, "items": {}}
+_SHARED_LOCK = threading.RLock()
+
+
+@contextlib.contextmanager
+def shared_scorers():
+    """Within this block (and in threads started within it), stages built with equal scoring
+    inputs share their scoring functions, so each program is traced once."""
+    with _SHARED_LOCK:
+        _SHARED["depth"] += 1
+    try:
+        yield
+    finally:
+        with _SHARED_LOCK:
+            _SHARED["depth"] -= 1
+            if _SHARED["depth"] == 0:
+                _SHARED["items"].clear()
+
+
+def _shared(key: tuple, anchors: tuple, build: Callable):
+    """build(), or inside shared_scorers() the value built for `key` before. `key` may hold
+    ids of `anchors`: the entry keeps them alive and is used only while they are the same
+    objects."""
+    with _SHARED_LOCK:
+        if _SHARED["depth"] == 0:
+            return build()
+        hit = _SHARED["items"].get(key)
+        if hit is not None and len(hit[0]) == len(anchors) and all(a is b for a, b in zip(hit[0], anchors)):
+            return hit[1]
+        value = build()  # under the lock: two threads building one stage get one set of functions
+        _SHARED["items"][key] = (anchors, value)
+        return value
+
+
 def _scorers(draw, score, feasible, base, space: ga.Space, settings: TuneSettings, sharding, train_score=None,
              jit_draw: bool = True, paired=None):
     """fitness(genes, key) on n_scenarios drawn from key (inf where `feasible` says no),
@@ -100,22 +143,18 @@ def _scorers(draw, score, feasible, base, space: ga.Space, settings: TuneSetting
     population cannot change how it is computed. paired(pp, dd) -> (B, nj), the score of
     set i on draw i (inf where diverged), given on the kernel path (FLAT_EVAL): then both
     run through one compiled program of the fitness's size."""
-    common = _scorer_parts(draw, base, space, settings, sharding, jit_draw)
-    if paired is not None and train_score is None:
-        return _paired_scorers(common, paired, feasible, settings, sharding)
+    flat = paired is not None and train_score is None
+    anchors = (draw, score, feasible, train_score, paired, sharding)
+    key = ("scorers", *map(id, anchors), flat, jit_draw, settings.eval_chunk, settings.n_scenarios,
+           settings.n_val_scenarios, settings.ga.population)
+    build = (lambda: _paired_programs(paired, feasible, settings, sharding)) if flat else \
+        (lambda: _programs(score, feasible, train_score, settings, sharding))
+    progs = _shared(key, anchors, lambda: dict(build(), **_draws(draw, settings, jit_draw)))
+    common = _scorer_parts(progs, base, space, settings, sharding)
+    if flat:
+        return _paired_scorers(common, progs, settings)
     draw_train, draw_val, decode, base_arrays, val_key = common
-
-    # the GA's fitness, (params, draws, base) -> (P, nj); the validation draws always take `score`
-    train = train_score or (lambda params, d, b: score(params, d))
-
-    def masked(params, db):
-        d, b = db
-        J = train(params, d, b)
-        ok = feasible(params)
-        return J if ok is None else jnp.where(ok, J, jnp.inf)
-
-    score_cands = distribute(chunked(masked, settings.eval_chunk), sharding)
-    score_params = jax.jit(score)
+    score_cands, score_params = progs["score_cands"], progs["score_params"]
 
     def fitness(genes, key):
         return score_cands(decode(genes, base_arrays), (draw_train(key), base_arrays))
@@ -131,12 +170,31 @@ def _scorers(draw, score, feasible, base, space: ga.Space, settings: TuneSetting
     return fitness, evaluate
 
 
-def _scorer_parts(draw, base, space, settings, sharding, jit_draw):
+def _programs(score, feasible, train_score, settings, sharding) -> dict:
+    """_scorers' compiled programs: the GA's fitness over candidates, the validation's over sets."""
+    # the GA's fitness, (params, draws, base) -> (P, nj); the validation draws always take `score`
+    train = train_score or (lambda params, d, b: score(params, d))
+
+    def masked(params, db):
+        d, b = db
+        J = train(params, d, b)
+        ok = feasible(params)
+        return J if ok is None else jnp.where(ok, J, jnp.inf)
+
+    return {"score_cands": distribute(chunked(masked, settings.eval_chunk), sharding),
+            "score_params": jax.jit(score)}
+
+
+def _draws(draw, settings, jit_draw) -> dict:
+    wrap = jax.jit if jit_draw else (lambda f: f)
+    return {"draw_train": wrap(lambda key: draw(key, settings.n_scenarios)),
+            "draw_val": wrap(lambda key: draw(key, settings.n_val_scenarios))}
+
+
+def _scorer_parts(progs, base, space, settings, sharding):
     """What both scorers share: the training and validation draws, the decode, the base gains
     as arrays and the validation key."""
-    wrap = jax.jit if jit_draw else (lambda f: f)
-    draw_train = wrap(lambda key: draw(key, settings.n_scenarios))
-    draw_val = wrap(lambda key: draw(key, settings.n_val_scenarios))
+    draw_train, draw_val = progs["draw_train"], progs["draw_val"]
     # The genes are decoded in a small program of their own, and the base gains are an argument,
     # not constants: the scoring program is then the same for every stage of a controller that
     # tunes other fields (law, fine-tune), for every restart and every seed, and the compilation
@@ -148,15 +206,9 @@ def _scorer_parts(draw, base, space, settings, sharding, jit_draw):
     return draw_train, draw_val, decode, base_arrays, val_key
 
 
-def _paired_scorers(common, paired, feasible, settings, sharding):
-    """_scorers with one compiled program for the fitness and the validation: paired
-    batches of P * n_scenarios rollouts (P the population), the validation's pairs padded
-    to whole batches. The scores equal _scorers' (tests/test_fused.py)."""
-    draw_train, draw_val, decode, base_arrays, val_key = common
+def _paired_programs(paired, feasible, settings, sharding) -> dict:
     S = settings.n_scenarios
     n_batch = settings.ga.population * S
-    run = distribute(chunked(paired, max(settings.eval_chunk, 0) * S, paired=True), sharding, paired=True)
-    cross = jax.jit(fused.cross)
 
     @jax.jit
     def train_score(params, J):
@@ -164,16 +216,28 @@ def _paired_scorers(common, paired, feasible, settings, sharding):
         ok = feasible(params)
         return J if ok is None else jnp.where(ok, J, jnp.inf)
 
-    def fitness(genes, key):
-        params = decode(genes, base_arrays)
-        return train_score(params, run(*cross(params, draw_train(key))))
-
     @jax.jit
     def pad(pp, dd):
         n = jax.tree_util.tree_leaves(pp)[0].shape[0]
         m = -(-n // n_batch) * n_batch
         ext = lambda t: jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], m - n, 0)]), t)  # noqa: E731
         return ext(pp), ext(dd)
+
+    return {"run": distribute(chunked(paired, max(settings.eval_chunk, 0) * S, paired=True), sharding, paired=True),
+            "cross": jax.jit(fused.cross), "train_score": train_score, "pad": pad}
+
+
+def _paired_scorers(common, progs, settings):
+    """_scorers with one compiled program for the fitness and the validation: paired
+    batches of P * n_scenarios rollouts (P the population), the validation's pairs padded
+    to whole batches. The scores equal _scorers' (tests/test_fused.py)."""
+    draw_train, draw_val, decode, base_arrays, val_key = common
+    n_batch = settings.ga.population * settings.n_scenarios
+    run, cross, train_score, pad = (progs[k] for k in ("run", "cross", "train_score", "pad"))
+
+    def fitness(genes, key):
+        params = decode(genes, base_arrays)
+        return train_score(params, run(*cross(params, draw_train(key))))
 
     def evaluate(params, key=val_key):
         d = draw_val(key)
@@ -339,24 +403,8 @@ def without_observer(cfg: dict, table: str, params_type) -> dict:
     return {k: v for k, v in b.items() if k not in leaves or cbase.part_of(params_type, k) != "eso"}
 
 
-def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None, table: str | None = None,
-              smooth: bool = False, actuator=None, sharding=None, surrogate: bool = True,
-              bounds: dict | None = None) -> Stage:
-    """Tune `controller`'s law parameters (or the fields of [tune.bounds.<table>], or of
-    `bounds`) under J_e,
-    with `actuator` (default ideal; e.g. the learned actuation network) in the loop.
-    `loss` (built with smooth or refine_steps > 0) runs the smooth surrogate law, or with
-    surrogate=False the law as it runs (for gradient diagnostics)."""
-    ctrl = controllers.make(controller, arm)
-    base = default_gains(cfg, ctrl, arm.nj, arm) if base is None else base
-    if bounds is None and settings.holds_observer(controller, actuator):
-        bounds = without_observer(cfg, table or controller, ctrl.params_type)
-    space = space_for(cfg, table or controller, ctrl.params_type, arm.nj, bounds)
-    horizon = int(round(settings.horizon_s / arm.dt))
-    q0 = q0_from_config(cfg, arm)
-    sensor = sensor_from_config(cfg)
-    red = objectives.law_reducer(arm.dt, horizon, settings.law_w, u_scale=np.asarray(arm.rated_torque))
-    use_fused = fused.chosen(settings.loop, arm, actuator)
+def _law_scoring(arm, ctrl, horizon, q0, sensor, red, use_fused, actuator, settings, floor):
+    """The law stage's scoring functions: (sample, score, relative, feasible, paired)."""
     if use_fused:  # one kernel per batch on a GPU (drsmc_jax/fused.py)
         frun = fused.make_batched(arm, ctrl, horizon, sensor=sensor, reducer=red, actuator=actuator)
         batched = fused.crossed(frun)
@@ -381,13 +429,6 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
         r = per_draw(params, sc) / per_draw(jax.tree_util.tree_map(lambda v: v[None], b), sc)
         return jnp.where(jnp.isnan(r), jnp.inf, r).mean(1)
 
-    # The observer floor guards tuning on the ideal plant, where J_e's effort term would trade the
-    # observer for a quieter torque; with an actuator model in the loop its delay prices a fast
-    # observer itself (measured on the twin: with the floor the network-tuned DRSMC kept its
-    # 300 rad/s defaults and overshot 3.1 %, without it 0.47 %), so there the floor is off. There
-    # DRSMC's tune.law_observer = "auto" holds the observer in this stage; the fine-tune searches it.
-    floor = settings.eso_floor(controller) if actuator is None else 0.0
-
     def feasible(params):
         return _feasible(params, arm.dt, settings.bl_gain_max, floor)
 
@@ -397,6 +438,38 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     def paired(pp, ss):
         return scored(frun(pp, ss))  # (B, nj)
 
+    return sample, score, relative, feasible, paired
+
+
+def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None, table: str | None = None,
+              smooth: bool = False, actuator=None, sharding=None, surrogate: bool = True,
+              bounds: dict | None = None) -> Stage:
+    """Tune `controller`'s law parameters (or the fields of [tune.bounds.<table>], or of
+    `bounds`) under J_e,
+    with `actuator` (default ideal; e.g. the learned actuation network) in the loop.
+    `loss` (built with smooth or refine_steps > 0) runs the smooth surrogate law, or with
+    surrogate=False the law as it runs (for gradient diagnostics)."""
+    ctrl = controllers.make(controller, arm)
+    base = default_gains(cfg, ctrl, arm.nj, arm) if base is None else base
+    if bounds is None and settings.holds_observer(controller, actuator):
+        bounds = without_observer(cfg, table or controller, ctrl.params_type)
+    space = space_for(cfg, table or controller, ctrl.params_type, arm.nj, bounds)
+    horizon = int(round(settings.horizon_s / arm.dt))
+    q0 = q0_from_config(cfg, arm)
+    sensor = sensor_from_config(cfg)
+    red = objectives.law_reducer(arm.dt, horizon, settings.law_w, u_scale=np.asarray(arm.rated_torque))
+    use_fused = fused.chosen(settings.loop, arm, actuator)
+    # The observer floor guards tuning on the ideal plant, where J_e's effort term would trade the
+    # observer for a quieter torque; with an actuator model in the loop its delay prices a fast
+    # observer itself (measured on the twin: with the floor the network-tuned DRSMC kept its
+    # 300 rad/s defaults and overshot 3.1 %, without it 0.47 %), so there the floor is off. There
+    # DRSMC's tune.law_observer = "auto" holds the observer in this stage; the fine-tune searches it.
+    floor = settings.eso_floor(controller) if actuator is None else 0.0
+    key = ("law", id(arm), controller, id(actuator), horizon, tuple(np.ravel(q0).tolist()), sensor,
+           repr(settings.law_w), repr(settings.train), settings.horizon_s, settings.loop, settings.unroll,
+           settings.bl_gain_max, floor, use_fused)
+    sample, score, relative, feasible, paired = _shared(key, (arm, actuator), lambda: _law_scoring(
+        arm, ctrl, horizon, q0, sensor, red, use_fused, actuator, settings, floor))
     fitness, evaluate = _scorers(sample, score, feasible, base, space, settings, sharding,
                                  relative if settings.law_train_score == "relative" else None,
                                  paired=paired if flat_eval(use_fused) else None)
