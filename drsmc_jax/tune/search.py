@@ -81,6 +81,13 @@ def population_sharding(population: int, devices=None):
     return NamedSharding(Mesh(np.array(devs), ("pop",)), PartitionSpec("pop"))
 
 
+# A generation's bookkeeping as two small programs instead of op-by-op dispatches: the same
+# numbers (the keys fold_in(seed, g) split, the per-joint best and its genes); on the 2-core CPU
+# about 1.5 ms a generation less (BENCHMARKS.md).
+_gen_keys = jax.jit(lambda key, g: tuple(jax.random.split(jax.random.fold_in(key, g))))
+_best_of = jax.jit(ga.best_of)
+
+
 def run_search(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pathlib.Path | None = None,
                resume: bool = False, progress: bool = True, fingerprint_extra: str = "",
                stop_after: int | None = None, sharding=None, provenance: dict | None = None) -> GAResult:
@@ -133,16 +140,15 @@ def run_search(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt:
     t0 = time.perf_counter()
     g = start
     for g in range(start, c.generations):
-        key = jax.random.fold_in(base_key, g)
-        k_sc, k_ga = jax.random.split(key)
+        k_sc, k_ga = _gen_keys(base_key, g)
         te = time.perf_counter()
         fit = stage.fitness(genes, k_sc)
-        best = np.asarray(jnp.min(jnp.where(jnp.isfinite(fit), fit, jnp.inf), axis=0))
+        g_best, best = jax.device_get(_best_of(genes, fit))  # one program and one copy a generation
         if g > start:  # the first call compiles
             t_eval += time.perf_counter() - te
             n_eval += c.population * settings.n_scenarios
         history.append(best)
-        hall.append(np.asarray(ga.best_of(genes, fit)[0]))
+        hall.append(g_best)
         if g + 1 < c.generations:
             state = opt.tell(k_ga, state, fit, g)
             genes = state["genes"]
