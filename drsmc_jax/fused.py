@@ -497,6 +497,11 @@ def chosen(loop_setting: str, arm, actuator=None) -> bool:
     why = supported(arm, actuator)
     if loop_setting == "fused" and why:
         raise ValueError(f"loop 'fused' does not apply: {why}")
+    if loop_setting == "fused" and actuator is not None and actuator.name == "mlp" and resolve_mode("auto") == "xla":
+        # the network's 6.6 k multiply-adds a step as one XLA CPU loop body: at 16 rollouts its
+        # compile took all 24 GiB of the 2-core host and was killed (2026-12-22); 3 rollouts fit
+        raise ValueError("loop 'fused' with the actuation network runs only as the GPU kernel: on a CPU its "
+                         "XLA compile runs out of memory; use loop = 'scan' or 'auto'")
     if loop_setting == "auto":
         return why is None and jax.default_backend() == "gpu"
     return loop_setting == "fused"

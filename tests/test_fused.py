@@ -365,6 +365,11 @@ def test_loop_choice_and_refusals(arm):
     assert fused.chosen("auto", fused_arm) == (jax.default_backend() == "gpu")
     net_like = type("A", (), {"name": "friction_model"})()
     assert "actuator 'friction_model'" in fused.supported(fused_arm, net_like)
+    mlp = type("A", (), {"name": "mlp"})()
+    if jax.default_backend() == "cpu":  # the network's XLA loop does not fit a CPU's compile
+        with pytest.raises(ValueError, match="only as the GPU kernel"):
+            fused.chosen("fused", fused_arm, mlp)
+    assert not fused.chosen("scan", fused_arm, mlp)
     with pytest.raises(ValueError, match="mode must be one of"):
         fused.resolve_mode("cuda")
     with pytest.raises(cfglib.ConfigError, match="tune.loop"):

@@ -8,7 +8,9 @@ divergence flags and the wall time of each, side by side in one process.
 with libdevice's and with the GPU's own sines and cosines (fused.HW_MATH) in place of the
 default's one row; --share times it with the plant's and the nominal model's dynamics as
 one piece of code (fused.SHARE_CALLS: on two lanes and in a loop, fused.PAIRS) and as two,
-and with the TD's two fhan calls apart (td.SHARE_FHAN off).
+and with the TD's two fhan calls apart (td.SHARE_FHAN off). --actuator mlp puts an actuation
+network in every loop (--net FILE, else random weights of its shape: timing, not tracking);
+with --hw-math its ELU's expm1 goes to the hardware too.
 """
 import argparse
 import time
@@ -38,6 +40,8 @@ def main():
     ap.add_argument("--share", action="store_true",
                     help="the kernel with and without the dynamics' calls paired (fused.SHARE_CALLS), and with "
                          "the TD's apart (td.SHARE_FHAN off), not the MJX scan")
+    ap.add_argument("--actuator", default="ideal", choices=("ideal", "mlp"), help="actuator in every loop")
+    ap.add_argument("--net", default=None, help="with --actuator mlp: an actuation network file (train.train_actuator)")
     args = ap.parse_args()
     compile_cache.enable()  # a second run of the same kernels (under a profiler) skips their compiles
     cfg = cfglib.load_config()
@@ -48,8 +52,9 @@ def main():
     sc = tune.sample_scenarios(jax.random.PRNGKey(0), B, arm0, q0, st.train, T * arm0.dt)
     red = objectives.law_reducer(arm0.dt, T, st.law_w, u_scale=np.asarray(arm0.rated_torque))
     sensor = cfglib.sensor_from_config(cfg)
+    act = network(args, arm0) if args.actuator == "mlp" else None
     print(f"device {jax.devices()[0]}, dtype {jnp.zeros(0).dtype}, batch {B}, horizon {T}, "
-          f"fused mode {fused.resolve_mode(args.mode)}")
+          f"fused mode {fused.resolve_mode(args.mode)}, actuator {args.actuator}{f' ({args.net})' if args.net else ''}")
     for name in args.controllers.split(","):
         arm = resolve_backend(arm0, "fused")
         ctrl = controllers.make(name, arm)
@@ -60,29 +65,33 @@ def main():
         params = cbase_fix(name, params, p0)
         runs = {} if args.share or args.no_mjx else {"mjx scan": jax.jit(jax.vmap(loop.make_rollout(
             resolve_backend(arm0, "mjx"), controllers.make(name, resolve_backend(arm0, "mjx")), T, sensor=sensor,
-            reducer=red)))}
-        runs["fused scan"] = jax.jit(jax.vmap(loop.make_rollout(arm, ctrl, T, sensor=sensor, reducer=red)))
+            reducer=red, actuator=act)))}
+        runs["fused scan"] = jax.jit(jax.vmap(loop.make_rollout(arm, ctrl, T, sensor=sensor, reducer=red, actuator=act)))
         if args.share:
             for on in (False, "loop", "lanes"):
                 runs[f"fused loop, calls {'paired, ' + on if on else 'apart'}"] = jax.jit(fused.make_batched(
-                    arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, share_calls=on))
+                    arm, ctrl, T, sensor=sensor, reducer=red, actuator=act, mode=args.mode, share_calls=on))
             if name in ("ladrc", "drsmc", "smc"):  # the TD's two fhan calls apart (td.SHARE_FHAN off)
                 runs["fused loop, calls paired, lanes, TD's apart"] = fhan_apart(jax.jit(fused.make_batched(
-                    arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, share_calls=True)))
+                    arm, ctrl, T, sensor=sensor, reducer=red, actuator=act, mode=args.mode, share_calls=True)))
         elif not args.hw_math:  # with it, the two rows below (the default is one of them)
-            runs["fused loop"] = jax.jit(fused.make_batched(arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode))
+            runs["fused loop"] = jax.jit(fused.make_batched(arm, ctrl, T, sensor=sensor, reducer=red, actuator=act, mode=args.mode))
         else:
             for hw, tag in ((False, "libdevice"), (True, "hardware")):
-                runs[f"fused loop, {tag} sin/cos"] = jax.jit(fused.make_batched(
-                    arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, hw_math=hw))
+                runs[f"fused loop, {tag} sin/cos{'/expm1' if act else ''}"] = jax.jit(fused.make_batched(
+                    arm, ctrl, T, sensor=sensor, reducer=red, actuator=act, mode=args.mode, hw_math=hw))
         for blk in [None] * args.sync + [int(b) for b in args.blocks.split(",") if b]:
             if blk is not None:
                 runs[f"fused loop block {blk}"] = jax.jit(fused.make_batched(
-                    arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, block=blk))
+                    arm, ctrl, T, sensor=sensor, reducer=red, actuator=act, mode=args.mode, block=blk))
             if args.sync:
                 runs[f"fused loop{f' block {blk}' if blk else ''}, warps synced"] = with_setting(
                     fused, "SYNC_WARPS", True, jax.jit(fused.make_batched(
-                        arm, ctrl, T, sensor=sensor, reducer=red, mode=args.mode, block=blk)))
+                        arm, ctrl, T, sensor=sensor, reducer=red, actuator=act, mode=args.mode, block=blk)))
+        if act is not None and fused.resolve_mode(args.mode) == "xla":  # fused.chosen says why
+            print(f"{name:<6} the fused loop with the network is left out: as XLA CPU code its compile "
+                  f"runs out of memory (the GPU kernel is its path)")
+            runs = {k: v for k, v in runs.items() if not k.startswith("fused loop")}
         out, w = {}, max(map(len, runs))
         for tag, f in runs.items():
             t0 = time.perf_counter()
@@ -101,6 +110,19 @@ def main():
             rel = np.max(np.abs(J - ref)[ok] / np.maximum(np.abs(ref[ok]), 1e-12)) if ok.any() else float("nan")
             same_div = bool(np.all(np.asarray(out[tag][1]) == np.asarray(out["fused scan"][1])))
             print(f"{name:<6} {tag} vs fused scan: max rel |dJ_e| {rel:.2e}, same divergence flags {same_div}")
+
+
+def network(args, arm):
+    """The actuation network in the loop: args.net, or random weights of its shape."""
+    from drsmc_jax import actuation_net as an
+    if args.net:
+        net = an.load(args.net, arm.nj)
+    else:
+        nj, H = arm.nj, an.HISTORY
+        net = an.ActuationNet(an.init_params(jax.random.PRNGKey(0), nj), an.Norm(
+            jnp.zeros((nj, 2 * H)), 10 * jnp.ones((nj, 2 * H)), jnp.zeros(nj), jnp.ones(nj)), H, 1.0 / arm.dt,
+            tuple(arm.joint_names))
+    return an.mlp_actuator(net, arm.rated_torque)
 
 
 def with_setting(module, name, value, f):
