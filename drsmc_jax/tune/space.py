@@ -1,6 +1,9 @@
 """The searched fields: bounds tables, genes <-> params, and the feasibility masks."""
 from __future__ import annotations
 
+import functools
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -8,6 +11,7 @@ from drsmc_jax import eso as eso_lib, ga
 from drsmc_jax.config import ConfigError
 from drsmc_jax.controllers import base as cbase
 from drsmc_jax.controllers.common import Sliding
+
 
 def space_for(cfg: dict, table: str, params_type, nj: int, bounds: dict | None = None) -> ga.Space:
     """The search space of [tune.bounds.<table>] (or of `bounds`, named `table` in errors)."""
@@ -46,7 +50,17 @@ def encode(space: ga.Space, params):
 
 def stage_params(stage, genes):
     """The stage's base params with genes ((..., nj, d), gene units) in the searched fields."""
-    return assemble(stage.base, stage.space, stage.space.decode(jnp.asarray(genes)))
+    sp = stage.space
+    return _decoded(sp.names, stage.base, jnp.asarray(sp.lo), jnp.asarray(sp.hi), jnp.asarray(sp.log),
+                    jnp.asarray(genes))
+
+
+# One program per shape where the eager decode and assembly compiled a dozen small ones (each a
+# compile, or a read from the compilation cache, per process; the same numbers).
+@functools.partial(jax.jit, static_argnums=0)
+def _decoded(names, base, lo, hi, log, genes):
+    space = ga.Space(names, lo, hi, log)
+    return assemble(base, space, space.decode(genes))
 
 
 def boundary_layer_gain(params, dt: float):

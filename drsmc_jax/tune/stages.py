@@ -87,10 +87,22 @@ def fixed_batches(params, size: int = EVAL_BATCH):
     """params with (P, ...) leaves -> (P, list of params with (size, ...) leaves), the last
     padded with copies of the final set, so a jit over one batch compiles once for any P."""
     P = jax.tree_util.tree_leaves(params)[0].shape[0]
+    return P, list(_padded_batches(params, size))
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _joined(parts, n: int):
+    """The batches' leaves concatenated on axis 0, the first n kept (undoes _padded_batches)."""
+    return jax.tree_util.tree_map(lambda *v: jnp.concatenate(v)[:n], *parts)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _padded_batches(params, size: int):
+    # one program per shape where the eager pad and slices compiled several small ones
+    P = jax.tree_util.tree_leaves(params)[0].shape[0]
     n = -(-P // size) * size
-    padded = jax.tree_util.tree_map(
-        lambda v: jnp.concatenate([jnp.asarray(v), jnp.repeat(jnp.asarray(v)[-1:], n - P, 0)]), params)
-    return P, [jax.tree_util.tree_map(lambda v: v[i:i + size], padded) for i in range(0, n, size)]
+    padded = jax.tree_util.tree_map(lambda v: jnp.concatenate([v, jnp.repeat(v[-1:], n - P, 0)]), params)
+    return tuple(jax.tree_util.tree_map(lambda v: v[i:i + size], padded) for i in range(0, n, size))
 
 
 # Scorers shared by the stages of one run. Every stage used to build its closures anew, so jit
@@ -165,7 +177,7 @@ def _scorers(draw, score, feasible, base, space: ga.Space, settings: TuneSetting
         # against ~0.02 s to run one set)
         P, batches = fixed_batches(params)
         d = draw_val(key)
-        return jnp.concatenate([score_params(b, d) for b in batches])[:P]
+        return _joined([score_params(b, d) for b in batches], P)
 
     return fitness, evaluate
 
@@ -325,10 +337,8 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
         sc = sample(key, S)
         if S == S_run:  # the training draw, every generation
             return excite_chunk(sc)
-        n = -(-S // S_run) * S_run
-        sc = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], n - S, 0)]), sc)
-        parts = [excite_chunk(jax.tree_util.tree_map(lambda x: x[i:i + S_run], sc)) for i in range(0, n, S_run)]
-        return jax.tree_util.tree_map(lambda *v: jnp.concatenate(v)[:S], *parts)
+        parts = [excite_chunk(c) for c in _padded_batches(sc, S_run)]
+        return _joined(parts, S)
 
     def replay_parts(p, d):
         """(fixed, carry0, xs) of ESO params p ((nj,) leaves) on one excitation trace d."""
@@ -392,7 +402,7 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
         return jnp.mean(jax.vmap(lambda dd: replay(p, dd))(d), axis=0)
 
     return Stage("eso", space, base, fitness, evaluate, loss,
-                 lambda key: data(key, settings.refine_scenarios), feasible)
+                 lambda key: data(key, settings.refine_scenarios), jax.jit(feasible))  # one program, eager
 
 
 def without_observer(cfg: dict, table: str, params_type) -> dict:
@@ -493,7 +503,7 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
         return jnp.mean(J, axis=0)
 
     return Stage("law", space, base, fitness, evaluate, loss,
-                 lambda key: sample(key, settings.refine_scenarios), feasible)
+                 lambda key: sample(key, settings.refine_scenarios), jax.jit(feasible))  # one program, eager
 
 
 # ---------------------------------------------------------------- GA driver
