@@ -57,6 +57,14 @@ def init_params(key, nj: int, history: int = HISTORY):
     return jax.vmap(lambda k: model.init(k, jnp.zeros((2 * history,)))["params"])(keys)
 
 
+def untrained(nj: int, joint_names, rate_hz: float, x_std: float = 1.0, weights_seed: int = 0) -> ActuationNet:
+    """A network of the trained one's shape with initial weights and a plain normalisation
+    (x_std for every input, output unscaled): for kernels and tests that need its code, not
+    its torques."""
+    norm = Norm(jnp.zeros((nj, 2 * HISTORY)), x_std * jnp.ones((nj, 2 * HISTORY)), jnp.zeros(nj), jnp.ones(nj))
+    return ActuationNet(init_params(jax.random.PRNGKey(weights_seed), nj), norm, HISTORY, float(rate_hz), tuple(joint_names))
+
+
 def predict(net: ActuationNet, tau_hist, qvel_hist):
     """tau_hist, qvel_hist: (..., H, nj), oldest first -> delivered torque (..., nj)."""
     x = jnp.concatenate([jnp.swapaxes(tau_hist, -1, -2), jnp.swapaxes(qvel_hist, -1, -2)], -1)  # (..., nj, 2H)

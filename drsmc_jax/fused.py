@@ -488,6 +488,16 @@ def as_trace(out: dict) -> loop.Trace:
 LOOPS = ("auto", "scan", "fused")
 
 
+def unfit(actuator, mode: str) -> str | None:
+    """Why the fused loop in `mode` should not be built for `actuator`, or None. The network's
+    6.6 k multiply-adds a step as one XLA CPU loop body ("xla"): at 16 rollouts its compile took
+    all 24 GiB of the 2-core host and was killed (2026-12-22; 3 rollouts fit, 1.2 GB)."""
+    if actuator is not None and actuator.name == "mlp" and resolve_mode(mode) == "xla":
+        return ("the actuation network's loop runs only as the GPU kernel: as XLA CPU code its compile "
+                "runs out of memory")
+    return None
+
+
 def chosen(loop_setting: str, arm, actuator=None) -> bool:
     """Whether `[tune] loop` picks the fused loop: "fused" (ValueError where it does not
     apply), "scan" never, "auto" on a GPU where it applies (on the 2-core CPU the vmapped
@@ -497,11 +507,8 @@ def chosen(loop_setting: str, arm, actuator=None) -> bool:
     why = supported(arm, actuator)
     if loop_setting == "fused" and why:
         raise ValueError(f"loop 'fused' does not apply: {why}")
-    if loop_setting == "fused" and actuator is not None and actuator.name == "mlp" and resolve_mode("auto") == "xla":
-        # the network's 6.6 k multiply-adds a step as one XLA CPU loop body: at 16 rollouts its
-        # compile took all 24 GiB of the 2-core host and was killed (2026-12-22); 3 rollouts fit
-        raise ValueError("loop 'fused' with the actuation network runs only as the GPU kernel: on a CPU its "
-                         "XLA compile runs out of memory; use loop = 'scan' or 'auto'")
+    if loop_setting == "fused" and unfit(actuator, "auto"):
+        raise ValueError(f"loop 'fused' does not fit here: {unfit(actuator, 'auto')}; use loop = 'scan' or 'auto'")
     if loop_setting == "auto":
         return why is None and jax.default_backend() == "gpu"
     return loop_setting == "fused"

@@ -181,11 +181,9 @@ def test_kernel_takes_the_hardware_sines_below_the_small_batch_bound(cfg, setup,
     assert lowered(hw_math=False) == 0
 
 
-def _tiny_net(a, std=10.0):
+def _tiny_net(a):
     from drsmc_jax import actuation_net as an
-    return an.ActuationNet(an.init_params(jax.random.PRNGKey(0), a.nj), an.Norm(
-        jnp.zeros((a.nj, 2 * an.HISTORY)), std * jnp.ones((a.nj, 2 * an.HISTORY)), jnp.zeros(a.nj), jnp.ones(a.nj)),
-        an.HISTORY, 1.0 / a.dt, a.joint_names)
+    return an.untrained(a.nj, a.joint_names, 1.0 / a.dt, x_std=10.0)
 
 
 def test_kernel_takes_the_hardware_exp_for_the_network(cfg, setup, monkeypatch):

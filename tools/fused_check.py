@@ -88,9 +88,9 @@ def main():
                 runs[f"fused loop{f' block {blk}' if blk else ''}, warps synced"] = with_setting(
                     fused, "SYNC_WARPS", True, jax.jit(fused.make_batched(
                         arm, ctrl, T, sensor=sensor, reducer=red, actuator=act, mode=args.mode, block=blk)))
-        if act is not None and fused.resolve_mode(args.mode) == "xla":  # fused.chosen says why
-            print(f"{name:<6} the fused loop with the network is left out: as XLA CPU code its compile "
-                  f"runs out of memory (the GPU kernel is its path)")
+        why = fused.unfit(act, args.mode)
+        if why:
+            print(f"{name:<6} the fused loop is left out: {why}")
             runs = {k: v for k, v in runs.items() if not k.startswith("fused loop")}
         out, w = {}, max(map(len, runs))
         for tag, f in runs.items():
@@ -115,13 +115,7 @@ def main():
 def network(args, arm):
     """The actuation network in the loop: args.net, or random weights of its shape."""
     from drsmc_jax import actuation_net as an
-    if args.net:
-        net = an.load(args.net, arm.nj)
-    else:
-        nj, H = arm.nj, an.HISTORY
-        net = an.ActuationNet(an.init_params(jax.random.PRNGKey(0), nj), an.Norm(
-            jnp.zeros((nj, 2 * H)), 10 * jnp.ones((nj, 2 * H)), jnp.zeros(nj), jnp.ones(nj)), H, 1.0 / arm.dt,
-            tuple(arm.joint_names))
+    net = an.load(args.net, arm.nj) if args.net else an.untrained(arm.nj, arm.joint_names, 1.0 / arm.dt, x_std=10.0)
     return an.mlp_actuator(net, arm.rated_torque)
 
 

@@ -164,11 +164,7 @@ def main():
     act = None
     if args.actuator == "mlp":
         from drsmc_jax import actuation_net as an
-        nj, H = arm.nj, an.HISTORY
-        norm = an.Norm(jnp.zeros((nj, 2 * H)), jnp.ones((nj, 2 * H)), jnp.zeros(nj), jnp.ones(nj))
-        net = an.ActuationNet(an.init_params(jax.random.PRNGKey(0), nj), norm, H, 1000.0,
-                              tuple(f"j{i}" for i in range(nj)))
-        act = an.mlp_actuator(net, arm.rated_torque)
+        act = an.mlp_actuator(an.untrained(arm.nj, arm.joint_names, 1.0 / arm.dt), arm.rated_torque)
     out = args.keep or tempfile.mkdtemp()
     os.makedirs(out, exist_ok=True)
     print(f"sm_90, batch {B}, horizon {T}, block {args.block or 'default'}, chunk {fused.CHUNK}, "

@@ -220,7 +220,6 @@ def _scorer_parts(progs, base, space, settings, sharding):
 
 def _paired_programs(paired, feasible, settings, sharding) -> dict:
     S = settings.n_scenarios
-    n_batch = settings.ga.population * S
 
     @jax.jit
     def train_score(params, J):
@@ -228,15 +227,8 @@ def _paired_programs(paired, feasible, settings, sharding) -> dict:
         ok = feasible(params)
         return J if ok is None else jnp.where(ok, J, jnp.inf)
 
-    @jax.jit
-    def pad(pp, dd):
-        n = jax.tree_util.tree_leaves(pp)[0].shape[0]
-        m = -(-n // n_batch) * n_batch
-        ext = lambda t: jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], m - n, 0)]), t)  # noqa: E731
-        return ext(pp), ext(dd)
-
     return {"run": distribute(chunked(paired, max(settings.eval_chunk, 0) * S, paired=True), sharding, paired=True),
-            "cross": jax.jit(fused.cross), "train_score": train_score, "pad": pad}
+            "cross": jax.jit(fused.cross), "train_score": train_score}
 
 
 def _paired_scorers(common, progs, settings):
@@ -245,7 +237,7 @@ def _paired_scorers(common, progs, settings):
     to whole batches. The scores equal _scorers' (tests/test_fused.py)."""
     draw_train, draw_val, decode, base_arrays, val_key = common
     n_batch = settings.ga.population * settings.n_scenarios
-    run, cross, train_score, pad = (progs[k] for k in ("run", "cross", "train_score", "pad"))
+    run, cross, train_score = (progs[k] for k in ("run", "cross", "train_score"))
 
     def fitness(genes, key):
         params = decode(genes, base_arrays)
@@ -255,9 +247,7 @@ def _paired_scorers(common, progs, settings):
         d = draw_val(key)
         P = jax.tree_util.tree_leaves(params)[0].shape[0]
         n_val = jax.tree_util.tree_leaves(d)[0].shape[0]
-        pp, dd = pad(*cross(params, d))
-        parts = [run(*jax.tree_util.tree_map(lambda x: x[i:i + n_batch], (pp, dd)))
-                 for i in range(0, jax.tree_util.tree_leaves(pp)[0].shape[0], n_batch)]
+        parts = [run(*b) for b in _padded_batches(cross(params, d), n_batch)]  # whole batches of the fitness's size
         return _val_mean(jnp.concatenate(parts), P, n_val)
 
     return fitness, evaluate
@@ -475,7 +465,7 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     # 300 rad/s defaults and overshot 3.1 %, without it 0.47 %), so there the floor is off. There
     # DRSMC's tune.law_observer = "auto" holds the observer in this stage; the fine-tune searches it.
     floor = settings.eso_floor(controller) if actuator is None else 0.0
-    key = ("law", id(arm), controller, id(actuator), horizon, tuple(np.ravel(q0).tolist()), sensor,
+    key = ("law", id(arm), controller, id(actuator), tuple(np.ravel(q0).tolist()), sensor,
            repr(settings.law_w), repr(settings.train), settings.horizon_s, settings.loop, settings.unroll,
            settings.bl_gain_max, floor, use_fused)
     sample, score, relative, feasible, paired = _shared(key, (arm, actuator), lambda: _law_scoring(
