@@ -370,8 +370,9 @@ def render(res, notes: str | None = None) -> str:
               f"Network validation (held-out twin runs, mean over joints): MAE {_fmt(v.get('mae'))} Nm vs the ideal "
               f"actuator's {_fmt(v.get('mae_ideal'))} Nm; RMS {_fmt(v.get('rms'))} vs {_fmt(v.get('rms_ideal'))} Nm "
               "(paper: MAE 0.297 vs 0.578). Figure: `fig3_actuation_network.png`.", "",
-              "DRSMC law tuned twice (same budget), with the ideal actuator and with the network in the loop, then "
-              "run on the square wave (`fig4_transfer.png`; errors raw, q_d - true q, from `train.transfer`):", "",
+              "DRSMC tuned twice (the same pipeline and budget, first tuning seed), with the ideal actuator and with "
+              "the network in the loop, then run on the square wave (`fig4_transfer.png`; errors raw, q_d - true q, "
+              "from `train.transfer`):", "",
               "| tuned with | where | t_s [s] | overshoot [%] | e_ss [deg] | t_r [s] |", "|---|---|---|---|---|---|"]
         for tag, r in act.get("transfer", {}).items():
             for where in ("sim", "twin"):

@@ -398,12 +398,14 @@ def actuation_net(args, cfg, out: pathlib.Path) -> pathlib.Path:
     return net
 
 
-def actuation(args, cfg, arm, settings, sharding, out: pathlib.Path, net: pathlib.Path) -> dict:
-    """The network's validation error and Fig. 4's transfer experiment."""
+def actuation(args, cfg, arm, settings, sharding, out: pathlib.Path, net: pathlib.Path, tuned: dict) -> dict:
+    """The network's validation error and Fig. 4's transfer experiment. `tuned`: DRSMC's
+    gains of the first tuning seed, {"ideal"|"mlp": params}; the pipelines above tuned them
+    with each actuator, so the transfer runs them rather than tuning its own."""
     with np.load(net, allow_pickle=False) as z:
         meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
     rows = transfer.run(cfg, arm, settings, sharding, "drsmc", net, out / "transfer", resume=args.resume,
-                        progress=not args.no_progress, plot=out / "fig4_transfer.png")
+                        progress=not args.no_progress, plot=out / "fig4_transfer.png", tuned=tuned)
     val = meta.get("val", {})
     return {"network_val": {k: float(np.mean(v)) for k, v in val.items()}, "transfer": rows}
 
@@ -494,7 +496,9 @@ def main(argv=None):
     robust_rows = res.pop("_robust_rows")
     if net is not None:
         t0 = time.perf_counter()
-        res["actuation"] = actuation(args, cfg, arm, settings, sharding, out, net)
+        s0 = args.seed_list[0]
+        res["actuation"] = actuation(args, cfg, arm, settings, sharding, out, net,
+                                     {"ideal": gains["ideal"][s0]["drsmc"], "mlp": gains["network"][s0]["drsmc"]})
         timings["actuation_s"] = time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - t_start
     dev = jax.devices()[0]

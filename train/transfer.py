@@ -53,21 +53,43 @@ def square_run(arm, plant, ctrl, params, actuator, cfg):
 
 
 def run(cfg, arm, settings, sharding, controller: str, net, out, *, resume: bool = False, progress: bool = True,
-        plot=None) -> dict:
+        plot=None, tuned: dict | None = None) -> dict:
     """Tune `controller`'s law twice (ideal actuator, network `net` in the loop), run both
     gain sets on the square wave in simulation and on the twin; write transfer.json under
-    `out` (and the plot). Returns {"ideal"|"mlp": {"sim"|"twin": metrics}}."""
+    `out` (and the plot). Returns {"ideal"|"mlp": {"sim"|"twin": metrics}}.
+    `tuned` ({"ideal"|"mlp": params}): gains tuned elsewhere with each actuator (as
+    train.reproduce's pipelines do); then nothing is tuned here."""
     mlp, mlp_id = tuning_cli.load_actuator(net, arm)
+    ctrl = controllers.make(controller, arm)
+    if tuned is None:
+        tuned = tune_both(cfg, arm, settings, sharding, controller, mlp, mlp_id, out, resume=resume,
+                          progress=progress)
+    return compare(cfg, arm, ctrl, controller, tuned, mlp, out, plot)
+
+
+def tune_both(cfg, arm, settings, sharding, controller, mlp, mlp_id, out, *, resume, progress) -> dict:
+    """The law tuned from the defaults with the ideal actuator and with the network."""
     base = tuning_cli.load_base(None, cfg, arm, controller)
     tuned = {}
     for tag, act in (("ideal", None), ("mlp", mlp)):
+        done = pathlib.Path(out) / f"{controller}_{tag}.json"
+        if resume and done.is_file():  # a finished tune is kept
+            tuned[tag] = tuning_cli.load_base(str(done), cfg, arm, controller)
+            print(f"kept the finished tune {done}")
+            continue
+        # a tune that never started has no checkpoint: it starts afresh
+        ckpt = tune.checkpoint_path(out, f"{controller}_{tag}")
         st = tune.law_stage(arm, cfg, controller, settings, base, actuator=act, sharding=sharding)
         r = tuning_cli.run_stage(cfg, arm, settings, st, controller, f"{controller}_{tag}", "J_e", base,
-                                 out=out, resume=resume, progress=progress, sharding=sharding,
+                                 out=out, resume=resume and ckpt.is_file(), progress=progress, sharding=sharding,
                                  extra_meta={"actuator": tag}, actuator=act,
                                  actuator_id=mlp_id if act is not None else "")
         tuned[tag] = r["params"]
-    ctrl = controllers.make(controller, arm)
+    return tuned
+
+
+def compare(cfg, arm, ctrl, controller, tuned, mlp, out, plot) -> dict:
+    """Both gain sets on the square wave in simulation and on the twin."""
     tw = twin_arm(arm)
     rows, traces = {}, {}
     for tag in ("ideal", "mlp"):
