@@ -139,6 +139,37 @@ def test_eso_excitation_runs_in_chunks_of_the_training_draw(cfg, arm):
     assert np.ptp(np.asarray(d["u"])[:, -1], axis=0).max() > 0  # the scenarios differ
 
 
+def test_eso_draws_made_generations_ahead_are_the_generations_own(cfg, arm, monkeypatch):
+    """On the kernel path the search draws the ESO's excitation for DRAW_AHEAD generations at
+    once: the same draws, so the same search, as one generation at a time (here the fused
+    loop's CPU form stands in for the kernel, in blocks of 3 over 5 generations)."""
+    from drsmc_jax.tune import search, stages
+    monkeypatch.setattr(stages, "FLAT_EVAL", True)
+    monkeypatch.setattr(stages, "DRAW_AHEAD", 3)
+    cfg = cfglib.load_config(overrides=TINY + ["tune.loop=fused", "tune.generations=5", "tune.horizon_s=0.2"])
+    s = tune.settings_from_config(cfg)
+    st = tune.eso_stage(arm, cfg, "drsmc", s)
+    assert st.draw_ahead is not None
+    base_key = jax.random.PRNGKey(s.seed)
+    keys = search._block_keys(base_key, 1, 3)
+    d = st.draw_ahead(keys)
+    assert d["y"].shape[:2] == (3, s.n_scenarios)
+    genes = jnp.asarray(np.broadcast_to(tune.encode(st.space, st.base), (s.ga.population,) + st.space.lo.shape)
+                        ) * jnp.linspace(0.9, 1.1, s.ga.population)[:, None, None]
+    for i in range(3):
+        k_sc, _ = search._gen_keys(base_key, 1 + i)
+        np.testing.assert_array_equal(np.asarray(keys[i]), np.asarray(k_sc))
+        np.testing.assert_array_equal(np.asarray(st.fitness_on(genes, search._take(d, i))),
+                                      np.asarray(st.fitness(genes, k_sc)), err_msg=f"generation {1 + i}")
+    one = tune.run_search(st._replace(draw_ahead=None, fitness_on=None), s, nj=arm.nj, progress=False)
+    calls = []
+    counted = st._replace(draw_ahead=lambda k: calls.append(k.shape[0]) or st.draw_ahead(k))
+    blocks = tune.run_search(counted, s, nj=arm.nj, progress=False)
+    assert calls == [3, 3]  # generations 0-2 and 3-5 (the last block's sixth draw unused)
+    np.testing.assert_array_equal(blocks.history, one.history)
+    np.testing.assert_array_equal(blocks.genes, one.genes)
+
+
 def test_tune_eso_small_budget_beats_defaults_and_resumes(tmp_path, capsys):
     from train import tune_eso
     full = tune_eso.main(["--controller", "ladrc", "--out", str(tmp_path / "a"), "--no-progress"]

@@ -19,6 +19,7 @@ from drsmc_jax import ga, optim
 from drsmc_jax.io_util import clear_stale_temps, save_npz_atomic
 from drsmc_jax.tune.settings import TuneSettings
 from drsmc_jax.tune.space import stage_params
+from drsmc_jax.tune import stages
 from drsmc_jax.tune.stages import Stage
 
 INIT_KEY = 2 ** 31 - 1  # fold_in index of the initial population (generations use 0..G-1)
@@ -86,6 +87,23 @@ def population_sharding(population: int, devices=None):
 # about 1.5 ms a generation less (BENCHMARKS.md).
 _gen_keys = jax.jit(lambda key, g: tuple(jax.random.split(jax.random.fold_in(key, g))))
 _best_of = jax.jit(ga.best_of)
+# the scenario keys of generations g .. g + K - 1, as _gen_keys gives them one by one
+_block_keys = jax.jit(lambda key, g, K: jax.vmap(lambda i: _gen_keys(key, g + i)[0])(jnp.arange(K)),
+                      static_argnums=2)
+_take = jax.jit(lambda d, i: jax.tree_util.tree_map(lambda x: x[i], d))
+
+
+class _Ahead:
+    """The stage's training draws made `stage.draw_ahead`'s block of generations at a time."""
+
+    def __init__(self, stage: Stage, base_key, block: int):
+        self.stage, self.key, self.K, self.g0, self.d = stage, base_key, block, None, None
+
+    def fitness(self, genes, g: int):
+        if self.g0 is None or not self.g0 <= g < self.g0 + self.K:
+            self.g0 = g
+            self.d = self.stage.draw_ahead(_block_keys(self.key, g, self.K))
+        return self.stage.fitness_on(genes, _take(self.d, g - self.g0))
 
 
 def run_search(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pathlib.Path | None = None,
@@ -136,13 +154,14 @@ def run_search(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt:
         except ImportError:  # pragma: no cover
             bar = None
     fit, val_best = None, None
+    ahead = None if stage.draw_ahead is None else _Ahead(stage, base_key, stages.DRAW_AHEAD)
     t_eval, n_eval = 0.0, 0
     t0 = time.perf_counter()
     g = start
     for g in range(start, c.generations):
         k_sc, k_ga = _gen_keys(base_key, g)
         te = time.perf_counter()
-        fit = stage.fitness(genes, k_sc)
+        fit = stage.fitness(genes, k_sc) if ahead is None else ahead.fitness(genes, g)
         g_best, best = jax.device_get(_best_of(genes, fit))  # one program and one copy a generation
         if g > start:  # the first call compiles
             t_eval += time.perf_counter() - te

@@ -80,6 +80,22 @@ def flat_eval(use_fused: bool) -> bool:
     return bool(FLAT_EVAL)
 
 
+# Generations whose ESO excitation runs as one batch on the kernel path (a GPU), where a
+# generation's few rollouts cost a launch's latency; 1 elsewhere (the CPU pays per rollout).
+# The draws are the same numbers either way (tests/test_tuning.py).
+DRAW_AHEAD = 50
+
+
+def draw_ahead_block(use_fused: bool) -> int:
+    return DRAW_AHEAD if flat_eval(use_fused) else 1
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _stacked(d, K: int):
+    """(K * S, ...) leaves as (K, S, ...)."""
+    return jax.tree_util.tree_map(lambda x: x.reshape((K, -1) + x.shape[1:]), d)
+
+
 EVAL_BATCH = 4  # sets per validation call (the guard's start, pick, refined pick, one spare)
 
 
@@ -168,8 +184,8 @@ def _scorers(draw, score, feasible, base, space: ga.Space, settings: TuneSetting
     draw_train, draw_val, decode, base_arrays, val_key = common
     score_cands, score_params = progs["score_cands"], progs["score_params"]
 
-    def fitness(genes, key):
-        return score_cands(decode(genes, base_arrays), (draw_train(key), base_arrays))
+    def fitness_on(genes, d):
+        return score_cands(decode(genes, base_arrays), (d, base_arrays))
 
     def evaluate(params, key=val_key):
         # fixed-size batches: selection, the progress bar and the guard score 1, 2, 3 or 25
@@ -179,7 +195,14 @@ def _scorers(draw, score, feasible, base, space: ga.Space, settings: TuneSetting
         d = draw_val(key)
         return _joined([score_params(b, d) for b in batches], P)
 
-    return fitness, evaluate
+    return _with_draw(fitness_on, draw_train), evaluate, fitness_on
+
+
+def _with_draw(fitness_on, draw_train):
+    """fitness(genes, key): fitness_on on the key's training draw."""
+    def fitness(genes, key):
+        return fitness_on(genes, draw_train(key))
+    return fitness
 
 
 def _programs(score, feasible, train_score, settings, sharding) -> dict:
@@ -239,9 +262,9 @@ def _paired_scorers(common, progs, settings):
     n_batch = settings.ga.population * settings.n_scenarios
     run, cross, train_score = (progs[k] for k in ("run", "cross", "train_score"))
 
-    def fitness(genes, key):
+    def fitness_on(genes, d):
         params = decode(genes, base_arrays)
-        return train_score(params, run(*cross(params, draw_train(key))))
+        return train_score(params, run(*cross(params, d)))
 
     def evaluate(params, key=val_key):
         d = draw_val(key)
@@ -250,7 +273,7 @@ def _paired_scorers(common, progs, settings):
         parts = [run(*b) for b in _padded_batches(cross(params, d), n_batch)]  # whole batches of the fitness's size
         return _val_mean(jnp.concatenate(parts), P, n_val)
 
-    return fitness, evaluate
+    return _with_draw(fitness_on, draw_train), evaluate, fitness_on
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2))
@@ -268,6 +291,12 @@ class Stage(NamedTuple):
     loss: Callable  # (genes (nj,d), scenarios) -> (nj,) differentiable J per joint (smooth surrogates)
     sample: Callable  # key -> scenarios for refinement
     feasible: Callable = lambda params: None  # params -> (P, nj) bool, or None (no constraint)
+    # Where a generation's training draw is a closed-loop run of its own (the ESO stage's
+    # excitation), the search may draw many generations' at once (draw_ahead: keys (K, 2) ->
+    # the K draws stacked) and score each (fitness_on: (genes, draw) -> what fitness gives for
+    # that draw's key). None: fitness(genes, key) alone.
+    fitness_on: Callable | None = None
+    draw_ahead: Callable | None = None
 
 
 def _excitation(arm, cfg, horizon, unroll: int, use_fused: bool = False):
@@ -322,13 +351,29 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     sample = jax.jit(lambda key, S: sample_scenarios(key, S, arm, q0, settings.train, settings.horizon_s),
                      static_argnums=1)
     excite_chunk = jax.jit(excited)
+    # On a GPU the excitation of one generation's few scenarios costs a kernel's latency, about
+    # what a few hundred cost: the search then draws DRAW_AHEAD generations in one run, and every
+    # other draw (validation, refinement) goes in chunks of that size, one compiled program.
+    ahead = draw_ahead_block(use_fused)
+    chunk = S_run * ahead
 
     def data(key, S):
         sc = sample(key, S)
-        if S == S_run:  # the training draw, every generation
+        if S == chunk:  # the training draw, every generation (without draws ahead)
             return excite_chunk(sc)
-        parts = [excite_chunk(c) for c in _padded_batches(sc, S_run)]
+        parts = [excite_chunk(c) for c in _padded_batches(sc, chunk)]
         return _joined(parts, S)
+
+    @jax.jit
+    def _sample_many(keys):
+        sc = jax.vmap(lambda k: sample_scenarios(k, S_run, arm, q0, settings.train, settings.horizon_s))(keys)
+        return jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), sc)
+
+    def data_ahead(keys):
+        """The training draws of keys (K, 2) stacked (K, S_run, ...): each equals data(key, S_run)."""
+        K = keys.shape[0]
+        parts = [excite_chunk(c) for c in _padded_batches(_sample_many(keys), chunk)]
+        return _stacked(_joined(parts, K * S_run), K)
 
     def replay_parts(p, d):
         """(fixed, carry0, xs) of ESO params p ((nj,) leaves) on one excitation trace d."""
@@ -384,15 +429,16 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     def paired(pp, dd):
         return jnp.where(dd["diverged"][:, None], jnp.inf, replay_paired(pp, dd))
 
-    fitness, evaluate = _scorers(data, score, feasible, base, space, settings, sharding, jit_draw=False,
-                                 paired=paired if flat_eval(use_fused) else None)
+    fitness, evaluate, fitness_on = _scorers(data, score, feasible, base, space, settings, sharding, jit_draw=False,
+                                             paired=paired if flat_eval(use_fused) else None)
 
     def loss(g, d):
         p = assemble(base, space, space.decode(g))
         return jnp.mean(jax.vmap(lambda dd: replay(p, dd))(d), axis=0)
 
     return Stage("eso", space, base, fitness, evaluate, loss,
-                 lambda key: data(key, settings.refine_scenarios), jax.jit(feasible))  # one program, eager
+                 lambda key: data(key, settings.refine_scenarios), jax.jit(feasible),  # one program, eager
+                 fitness_on=fitness_on if ahead > 1 else None, draw_ahead=data_ahead if ahead > 1 else None)
 
 
 def without_observer(cfg: dict, table: str, params_type) -> dict:
@@ -470,7 +516,7 @@ def law_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
            settings.bl_gain_max, floor, use_fused)
     sample, score, relative, feasible, paired = _shared(key, (arm, actuator), lambda: _law_scoring(
         arm, ctrl, horizon, q0, sensor, red, use_fused, actuator, settings, floor))
-    fitness, evaluate = _scorers(sample, score, feasible, base, space, settings, sharding,
+    fitness, evaluate, _ = _scorers(sample, score, feasible, base, space, settings, sharding,
                                  relative if settings.law_train_score == "relative" else None,
                                  paired=paired if flat_eval(use_fused) else None)
 
