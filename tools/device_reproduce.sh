@@ -7,12 +7,19 @@
 # run in the next call, put that archive at .repro/reproduce_paper.tgz here (ignored:
 # `echo /.repro/ >> .git/info/exclude`) and carry ".repro" with ".whl": the script unpacks it and
 # adds --resume (finished tunes are kept, a stage cut short continues from its last checkpoint,
-# written atomically).
+# written atomically). The compilation cache travels the same way (.repro/xla-cache.tgz, from
+# $OUT/xla-cache.tgz when under 12 MiB): a resumed call on a fresh machine then reads its kernels
+# back instead of compiling them again (in session 36 a resume spent 78 s recompiling one guard).
 . "$(dirname "$0")/device_env.sh"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
 python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())"
 RP=/tmp/reproduce_paper
 rm -rf "$RP" && mkdir -p "$RP"
+export DRSMC_COMPILE_CACHE=/tmp/xla-cache
+mkdir -p "$DRSMC_COMPILE_CACHE"
+if [ -f .repro/xla-cache.tgz ]; then
+  tar -xzf .repro/xla-cache.tgz -C "$DRSMC_COMPILE_CACHE" && echo "=== compilation cache: $(ls "$DRSMC_COMPILE_CACHE" | wc -l) entries carried"
+fi
 RESUME=
 if [ -f .repro/reproduce_paper.tgz ]; then
   tar -xzf .repro/reproduce_paper.tgz -C "$RP" && RESUME=--resume
@@ -28,5 +35,11 @@ cp "$RP/reproduce_device.log" "$OUT/reproduce_device.log"
 # The twin's excitation log (512,000 samples x 6 joints, 44 MB packed) stays behind: a resumed run
 # with the trained network needs no log (train.reproduce.actuation_net).
 tar -czf "$OUT/reproduce_paper.tgz" --exclude ./actuator/twin_log.npz -C "$RP" .
+tar -czf /tmp/xla-cache.tgz -C "$DRSMC_COMPILE_CACHE" .
+if [ "$(stat -c %s /tmp/xla-cache.tgz)" -lt $((12 * 1024 * 1024)) ]; then
+  cp /tmp/xla-cache.tgz "$OUT/xla-cache.tgz"
+else
+  echo "=== compilation cache $(du -h /tmp/xla-cache.tgz | cut -f1) packed: too large to carry, left behind"
+fi
 ls -la "$OUT"
 echo "=== [t=${SECONDS}s] done"
