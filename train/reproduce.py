@@ -125,6 +125,24 @@ def tune_seed(args, cfg, arm, sharding, seed: int, out: pathlib.Path, actuator=N
     return paths
 
 
+def network_ahead(args, cfg, arm, sharding, actuator, out: pathlib.Path) -> list:
+    """Threads that compile the network pipelines' first programs (the first controller's law
+    stage through the network, its guard and named checks) while the ideal-actuator tunes run,
+    as each pipeline compiles the next controller's: the first network stage compiled them on
+    the way (on one H100 its law stage took 82 s, against 45 s for the next seed's). None where
+    that pipeline is already done (a resumed run) or nothing is tuned."""
+    from drsmc_jax.tune import api
+    s0 = args.seed_list[0]
+    if args.skip_tune or not api.PRECOMPILE or \
+            (args.resume and gain_files(out / "tune_net" / f"seed{s0}")[NAMES[0]].is_file()):
+        return []
+    cfg_s = copy.deepcopy(cfg)
+    cfg_s["tune"]["seed"] = s0
+    base = cfglib.default_gains(cfg_s, controllers.make(NAMES[0], arm), arm.nj, arm)
+    return api.compile_ahead(api.ahead_tasks(arm, cfg_s, NAMES[0], tune.settings_from_config(cfg_s), base,
+                                             sharding=sharding, actuator=actuator))
+
+
 def load_all(arm, paths: dict) -> dict:
     return {n: load_gains(p, controllers.make(n, arm), arm) for n, p in paths.items()}
 
@@ -473,6 +491,7 @@ def main(argv=None):
     gains, gain_paths = {}, {}
     t0 = time.perf_counter()
     with tune.shared_scorers():  # every seed's stages trace their programs once
+        ahead = [] if net is None else network_ahead(args, cfg, arm, sharding, actuators["network"][0], out)
         for label, tname, gname in variants:
             act, act_id = actuators[label]
             gains[label], gain_paths[label] = {}, {}
@@ -488,6 +507,8 @@ def main(argv=None):
                 for n, p in paths.items():
                     shutil.copyfile(p, gdir / f"{n}.json")
                 gain_paths[label][s] = {n: str(gdir / f"{n}.json") for n in paths}
+        for w in ahead:
+            w.join()
     timings["tuning_s"] = time.perf_counter() - t0
     twin_label = "network" if net is not None else "ideal"
     t0 = time.perf_counter()
