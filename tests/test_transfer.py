@@ -36,9 +36,12 @@ def test_resume_keeps_a_finished_tune_and_starts_one_that_never_ran(tmp_path, cf
     rows = transfer.run(cfg, arm, None, None, "drsmc", "net.npz", tmp_path, resume=True, progress=False)
     # the network's tune had written no checkpoint: it runs afresh, not as a resume
     assert calls == [("drsmc_mlp", False)]
-    for a, b in zip(jax.tree_util.tree_leaves(ran[0][0]), jax.tree_util.tree_leaves(g), strict=True):
+    kept = [p for p, _ in ran if not isinstance(p, str)]  # the runs go in threads: any order
+    assert len(kept) == 2
+    for a, b in zip(jax.tree_util.tree_leaves(kept[0]), jax.tree_util.tree_leaves(g), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b))  # the kept file's gains
-    assert [p for p, _ in ran[2:]] == ["tuned-drsmc_mlp"] * 2 and ran[2][1] == "NET"
+    assert sorted(p for p, _ in ran if isinstance(p, str)) == ["tuned-drsmc_mlp"] * 2
+    assert ("tuned-drsmc_mlp", "NET") in ran
     assert set(rows) == {"ideal", "mlp"} and (tmp_path / "transfer.json").is_file()
     # with a checkpoint on disk the same tune resumes
     calls.clear()
@@ -52,4 +55,4 @@ def test_gains_tuned_elsewhere_are_compared_without_tuning(tmp_path, cfg, arm, m
     _stub(monkeypatch, calls, ran)
     transfer.run(cfg, arm, None, None, "drsmc", "net.npz", tmp_path, tuned={"ideal": "A", "mlp": "B"})
     assert calls == []
-    assert [p for p, _ in ran] == ["A", "A", "B", "B"] and ran[2][1] == "NET"
+    assert sorted(p for p, _ in ran) == ["A", "A", "B", "B"] and ("B", "NET") in ran and ("A", "NET") not in ran

@@ -55,12 +55,14 @@ def build_parser():
 if __name__ == "__main__" and common.help_requested():
     build_parser().parse_args()
 
+import concurrent.futures  # noqa: E402
 import copy  # noqa: E402
 import csv  # noqa: E402
 import json  # noqa: E402
 import pathlib  # noqa: E402
 import platform  # noqa: E402
 import shutil  # noqa: E402
+import threading  # noqa: E402
 import time  # noqa: E402
 
 import drsmc_jax  # noqa: E402,F401  (sets the CPU XLA flag before JAX starts)
@@ -158,9 +160,15 @@ class Evaluator:
         self.sensor = cfglib.sensor_from_config(cfg)
         self.actuators = {"sim": None, "twin": twin_actuator(arm)}
         self._fns = {}
+        self._lock = threading.Lock()  # experiments() runs its batches in threads
 
     def _fn(self, horizon, where):
         key = (horizon, where)
+        with self._lock:
+            return self._fn_locked(key)
+
+    def _fn_locked(self, key):
+        horizon, where = key
         if key not in self._fns:
             run = robust.make_plant_rollout(self.arm, combine(self.ctrls), horizon, sensor=self.sensor,
                                             actuator=self.actuators[where],
@@ -304,9 +312,8 @@ def experiments(args, cfg, arm, gains: dict, out: pathlib.Path) -> dict:
     res = {"conventions": dict(evaluate.CONVENTION_TITLES)} | {b: {c: {} for c in CONVENTIONS} for b in blocks}
     robust_rows = []
     tag = {"square": {"sim": "fig6_7", "twin": "fig10_11"}, "disturbance": {"sim": "fig8", "twin": "fig12_13"}}
+    jobs = []
     for scen, table in (("square", "table1"), ("disturbance", "table2")):
-        keys = METRICS[scen]
-        t1 = float(cfglib.scenario_spec(cfg, scen).dist_t1)
         for where, plants in (("sim", grid), ("twin", twin_pl)):
             nom_pl = nominal if where == "sim" else 0
             cases = []
@@ -325,16 +332,27 @@ def experiments(args, cfg, arm, gains: dict, out: pathlib.Path) -> dict:
                     ff = [dict(ctrl=n, tseed=s0, plant=nom_pl, noise=0, scenario=FF_SCENARIO, ff=True) for n in NAMES]
             # the feed-forward cases ride in the same batch (one compile) when the horizons match
             merge = bool(ff) and _horizon(cfg, FF_SCENARIO, arm) == _horizon(cfg, scen, arm)
-            t0 = time.perf_counter()
-            tr, per = ev.run(where, scen, cases + (ff if merge else []), gains[where], plants)
+            jobs.append((scen, table, where, nom_pl, cases, ff, merge,
+                         [(scen, cases + (ff if merge else []))] + ([(FF_SCENARIO, ff)] if ff and not merge else []),
+                         plants))
+    # Every batch runs in a thread of its own: each is one program (a horizon and a place), and
+    # their XLA compiles, most of their time, overlap (they release the GIL); the same numbers.
+    t0 = time.perf_counter()
+    with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, sum(len(j[7]) for j in jobs))) as pool:
+        runs = [[pool.submit(ev.run, where, name, cs, gains[where], plants) for name, cs in batches]
+                for (_, _, where, _, _, _, _, batches, plants) in jobs]
+        for (scen, table, where, nom_pl, cases, ff, merge, _, plants), futs in zip(jobs, runs):
+            keys = METRICS[scen]
+            t1 = float(cfglib.scenario_spec(cfg, scen).dist_t1)
+            tr, per = futs[0].result()
             if merge:
                 tr_ff, ff_idx = tr, list(range(len(cases), len(cases) + len(ff)))
                 per_ff, per = per[len(cases):], per[:len(cases)]
             elif ff:
-                tr_ff, per_ff = ev.run(where, FF_SCENARIO, ff, gains[where], plants)
+                tr_ff, per_ff = futs[1].result()
                 ff_idx = list(range(len(ff)))
-            print(f"{scen}/{where}: {len(cases) + len(ff)} rollouts in {time.perf_counter() - t0:.1f}s "
-                  "(incl. compile)", flush=True)
+            print(f"{scen}/{where}: {len(cases) + len(ff)} rollouts, ready {time.perf_counter() - t0:.1f}s after "
+                  "the experiments began (batches compile and run in parallel)", flush=True)
             main = {c["ctrl"]: i for i, c in enumerate(cases)
                     if not c.get("fig14") and c["tseed"] == s0 and c["plant"] == nom_pl and c["noise"] == 0}
             for conv in CONVENTIONS:

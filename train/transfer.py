@@ -26,6 +26,7 @@ def build_parser(names=common.CONTROLLERS):
 if __name__ == "__main__" and common.help_requested():
     build_parser().parse_args()
 
+import concurrent.futures  # noqa: E402
 import pathlib  # noqa: E402
 
 import drsmc_jax  # noqa: E402,F401  (sets the CPU XLA flag before JAX starts)
@@ -92,11 +93,15 @@ def compare(cfg, arm, ctrl, controller, tuned, mlp, out, plot) -> dict:
     """Both gain sets on the square wave in simulation and on the twin."""
     tw = twin_arm(arm)
     rows, traces = {}, {}
-    for tag in ("ideal", "mlp"):
-        sim_act = ideal(arm.rated_torque) if tag == "ideal" else mlp
-        (ms, ts), (mt, tt) = (square_run(arm, arm, ctrl, tuned[tag], sim_act, cfg),
-                              square_run(arm, tw, ctrl, tuned[tag], twin_actuator(arm), cfg))
-        rows[tag], traces[tag] = {"sim": ms, "twin": mt}, {"sim": ts, "twin": tt}
+    # the four runs compile in threads of their own (the compiles overlap; the same numbers)
+    with concurrent.futures.ThreadPoolExecutor(max_workers=4) as pool:
+        futs = {(tag, where): pool.submit(square_run, arm, plant, ctrl, tuned[tag], act, cfg)
+                for tag in ("ideal", "mlp")
+                for where, plant, act in (("sim", arm, ideal(arm.rated_torque) if tag == "ideal" else mlp),
+                                          ("twin", tw, twin_actuator(arm)))}
+        for tag in ("ideal", "mlp"):
+            (ms, ts), (mt, tt) = futs[tag, "sim"].result(), futs[tag, "twin"].result()
+            rows[tag], traces[tag] = {"sim": ms, "twin": mt}, {"sim": ts, "twin": tt}
     print(f"\ntransfer ({controller}, square wave, means over joints):")
     print(f"{'tuned with':<17}{'where':<7}{'t_s [s]':>10}{'overshoot [%]':>15}{'e_ss [deg]':>12}{'t_r [s]':>10}")
     for tag, r in rows.items():
