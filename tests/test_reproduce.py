@@ -117,7 +117,7 @@ def test_a_resumed_run_keeps_its_network_without_the_log(tmp_path, monkeypatch):
     assert net.read_bytes() == b"trained"
 
 
-def test_the_network_pipelines_first_programs_compile_ahead_unless_done(tmp_path, monkeypatch):
+def test_a_variants_first_programs_compile_ahead_unless_done(tmp_path, monkeypatch):
     from drsmc_jax.tune import api
     seen = []
     monkeypatch.setattr(api, "ahead_tasks", lambda arm, cfg, c, s, base, **k: seen.append((c, cfg["tune"]["seed"],
@@ -126,12 +126,12 @@ def test_the_network_pipelines_first_programs_compile_ahead_unless_done(tmp_path
     cfg = cfglib.load_config()
     arm = cfglib.arm_from_config(cfg)
     args = argparse.Namespace(seed_list=[3, 4], skip_tune=False, resume=False)
-    assert reproduce.network_ahead(args, cfg, arm, None, "NET", tmp_path) == ["thread T"]
+    assert reproduce.first_ahead(args, cfg, arm, None, "NET", tmp_path / "tune_net") == ["thread T"]
     assert seen == [(reproduce.NAMES[0], 3, "NET")]  # the first seed's first controller, through the network
     done = tmp_path / "tune_net" / "seed3" / f"{reproduce.NAMES[0]}.json"
     done.parent.mkdir(parents=True)
     done.write_text("{}")
     args.resume = True  # its pipeline finished before: nothing to compile ahead
-    assert reproduce.network_ahead(args, cfg, arm, None, "NET", tmp_path) == []
+    assert reproduce.first_ahead(args, cfg, arm, None, "NET", tmp_path / "tune_net") == []
     args.resume, args.skip_tune = False, True
-    assert reproduce.network_ahead(args, cfg, arm, None, "NET", tmp_path) == [] and len(seen) == 1
+    assert reproduce.first_ahead(args, cfg, arm, None, "NET", tmp_path / "tune_net") == [] and len(seen) == 1

@@ -127,16 +127,17 @@ def tune_seed(args, cfg, arm, sharding, seed: int, out: pathlib.Path, actuator=N
     return paths
 
 
-def network_ahead(args, cfg, arm, sharding, actuator, out: pathlib.Path) -> list:
-    """Threads that compile the network pipelines' first programs (the first controller's law
-    stage through the network, its guard and named checks) while the ideal-actuator tunes run,
-    as each pipeline compiles the next controller's: the first network stage compiled them on
-    the way (on one H100 its law stage took 82 s, against 45 s for the next seed's). None where
-    that pipeline is already done (a resumed run) or nothing is tuned."""
+def first_ahead(args, cfg, arm, sharding, actuator, folder: pathlib.Path) -> list:
+    """Threads that compile a variant's first programs (the first controller's law stage with
+    `actuator`, its guard and named checks, for the first seed; its pipeline's results go to
+    `folder`/seed<s>) while something else runs, as each pipeline compiles the next
+    controller's: the ideal variant's while the twin's log and network are made, the network's
+    while the ideal tunes run. The first stage of each compiled them on the way (one H100: the
+    network's first law stage took 82 s against 45 s for the next seed's, the ideal one 23 s
+    against 7). None where that pipeline is already done (a resumed run) or nothing is tuned."""
     from drsmc_jax.tune import api
     s0 = args.seed_list[0]
-    if args.skip_tune or not api.PRECOMPILE or \
-            (args.resume and gain_files(out / "tune_net" / f"seed{s0}")[NAMES[0]].is_file()):
+    if args.skip_tune or not api.PRECOMPILE or (args.resume and gain_files(folder / f"seed{s0}")[NAMES[0]].is_file()):
         return []
     cfg_s = copy.deepcopy(cfg)
     cfg_s["tune"]["seed"] = s0
@@ -501,15 +502,18 @@ def main(argv=None):
             fail(f"--skip-tune but no gains at {missing}; run without --skip-tune first")
     net = None
     actuators = {"ideal": (None, "")}
-    if not args.skip_actuator:  # first: the robot's gains are tuned through it
-        t0 = time.perf_counter()
-        net = actuation_net(args, cfg, out)
-        timings["actuation_net_s"] = time.perf_counter() - t0
-        actuators["network"] = tuning_cli.load_actuator(net, arm)
     gains, gain_paths = {}, {}
-    t0 = time.perf_counter()
     with tune.shared_scorers():  # every seed's stages trace their programs once
-        ahead = [] if net is None else network_ahead(args, cfg, arm, sharding, actuators["network"][0], out)
+        # (with nothing to overlap, the first pipeline would compile the same programs beside them)
+        ahead = [] if args.skip_actuator else first_ahead(args, cfg, arm, sharding, None, out / "tune")
+        if not args.skip_actuator:  # first: the robot's gains are tuned through it
+            t0 = time.perf_counter()
+            net = actuation_net(args, cfg, out)
+            timings["actuation_net_s"] = time.perf_counter() - t0
+            actuators["network"] = tuning_cli.load_actuator(net, arm)
+        t0 = time.perf_counter()
+        if net is not None:
+            ahead += first_ahead(args, cfg, arm, sharding, actuators["network"][0], out / "tune_net")
         for label, tname, gname in variants:
             act, act_id = actuators[label]
             gains[label], gain_paths[label] = {}, {}
