@@ -57,7 +57,8 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
     body(fixed, carry, x, k) -> (carry, y) is written for ONE rollout; here `fixed` and
     `carry` have the batch on axis 0 and `xs` (or None) is (length, batch, ...). Returns
     (carry, ys) with ys (length, batch, ...) (None where body's y is None). `fixed` is
-    read once (gains, scenario), `carry` is what the loop updates, `x` the step's input.
+    read once (gains, scenario), `carry` is what the loop updates, `x` the step's input
+    (leaves of xs that body never reads are not moved into the loop).
     The kernel runs one rollout per GPU thread, `block` per program (default: 32, one
     warp, below 16384 rollouts, so a small batch still spreads over the multiprocessors;
     else 128 on 4 warps). `hw_math` (True, False or "auto"; default HW_MATH) picks the
@@ -77,12 +78,23 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
             jax.ShapeDtypeStruct((), k_dtype))
     fixed_leaves = jax.tree_util.tree_leaves(fixed)
     carry_leaves, carry_tree = jax.tree_util.tree_flatten(carry)
-    x_leaves = [] if xs is None else jax.tree_util.tree_leaves(xs)
+    x_all = [] if xs is None else jax.tree_util.tree_leaves(xs)
     y_shapes, y_tree = jax.tree_util.tree_flatten(shapes_out[1])
+    # the step inputs the step leaves unread are not moved at all (e.g. a reference signal a
+    # controller does not take): zeros stand in for them
+    jaxpr = closed.jaxpr
+    x_used = _read_inputs(jaxpr, len(fixed_leaves) + len(carry_leaves), len(x_all))
+    x_leaves = [x for x, u in zip(x_all, x_used) if u]
     c_kinds = [(x.shape[1:], x.dtype) for x in carry_leaves]
     y_kinds = [(y.shape, y.dtype) for y in y_shapes]
     x_kinds = [(x.shape[2:], x.dtype) for x in x_leaves]
+    x_unused = [scalarize.pack([scalarize.constant(0, x.dtype)] * int(np.prod(x.shape[2:])), x.shape[2:])
+                for x in x_all]
     n_c = sum(int(np.prod(s)) for s, _ in c_kinds)
+
+    def x_objs(x_vecs):  # every x leaf's object, the unused ones zeros
+        it = iter(_objs(x_vecs, x_kinds))
+        return [next(it) if u else z for u, z in zip(x_used, x_unused)]
 
     # the kernel contracts multiply-adds (the interpreter as a * b + c: the same numbers as
     # the XLA loop, through the same code path) and divides by a root with one rsqrt (the
@@ -96,7 +108,7 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
     if how not in PAIRS:
         raise ValueError(f"fused.PAIR must be one of {PAIRS}, got {how!r}")
     pair = how if kernel and (share_calls in PAIRS or setting(share_calls, SHARE_CALLS)) else False
-    if pair and not scalarize.has_pairs(closed.jaxpr):
+    if pair and not scalarize.has_pairs(jaxpr):
         pair = False  # nothing to pair (PID): one thread a rollout
     lanes = 2 if pair == "lanes" else 1
 
@@ -104,8 +116,7 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
         kk = scalarize.pack([k], ())
         with scalarize.contracting(fma, rsqrt=mode == "pallas"), scalarize.intrinsics(own), \
                 scalarize.sharing(pair):
-            outs = scalarize.evaluate(closed.jaxpr, closed.consts,
-                                      fixed_objs + _objs(c_vecs, c_kinds) + _objs(x_vecs, x_kinds) + [kk])
+            outs = scalarize.evaluate(jaxpr, closed.consts, fixed_objs + _objs(c_vecs, c_kinds) + x_objs(x_vecs) + [kk])
         vecs = []
         for o, (_, d) in zip(outs, c_kinds + y_kinds):
             vecs += scalarize.vectors(o, batch_shape, d)
@@ -130,18 +141,13 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
     return carry, (jax.tree_util.tree_unflatten(y_tree, ys) if y_kinds else shapes_out[1])
 
 
-def _used_signals(body, args) -> list:
-    """Per leaf of args[2][1] (the step's signals), whether body's outputs depend on it
-    (one rollout's shapes: batch on axis 0 of fixed and carry, steps and batch on xs)."""
+def _read_inputs(jaxpr, n_before: int, n_x: int) -> list:
+    """Per step input (the n_x invars after the first n_before), whether jaxpr's outputs
+    read it. (The jaxpr itself is run as traced: a DCE'd copy would prune the two dynamics
+    calls' bodies apart, and scalarize pairs only calls of one body.)"""
     from jax._src.interpreters import partial_eval as pe
-    fixed, carry, (noise, sig) = args
-    one = lambda lead: lambda x: jax.ShapeDtypeStruct(x.shape[lead:], x.dtype)
-    absf = jax.tree_util.tree_map(one(1), (fixed, carry))
-    absx = jax.tree_util.tree_map(one(2), (noise, sig))
-    closed = jax.make_jaxpr(lambda f, c, x: body(f, c, x, jnp.int32(0)))(*absf, absx)
-    _, used = pe.dce_jaxpr(closed.jaxpr, [True] * len(closed.jaxpr.outvars))
-    n_before = len(jax.tree_util.tree_leaves(absf)) + len(jax.tree_util.tree_leaves(absx[0]))
-    return list(used[n_before:n_before + len(jax.tree_util.tree_leaves(sig))])
+    _, used = pe.dce_jaxpr(jaxpr, [True] * len(jaxpr.outvars), instantiate=False)
+    return list(used[n_before:n_before + n_x])
 
 
 def _fma_ptx(a, b, c):
@@ -460,17 +466,9 @@ def make_batched(arm, controller, horizon: int, *, sensor, reducer: loop.Reducer
         # the reference and the disturbance depend on time alone: computed ahead like the
         # noise, so the kernel holds neither their parameters nor their sines
         signals = jax.vmap(lambda k: jax.vmap(lambda s: loop.time_signals(s, k * arm.dt))(scen))(ks)
-        used = _used_signals(body, ((params, scen), (inner0, acc0), (noise, signals)))
-        zeros = [jnp.zeros(x.shape[2:], x.dtype) for x in signals]
-
-        def body_used(fixed, carry, x, k):  # unused signals are not moved at all
-            noise, sig = x
-            it = iter(sig)
-            return body(fixed, carry, (noise, tuple(next(it) if u else z for u, z in zip(used, zeros))), k)
-
-        xs = (noise, tuple(x for x, u in zip(signals, used) if u))
-        (inner, acc), ys = scan(body_used, (params, scen), (inner0, acc0), xs, horizon, mode=mode, block=block,
-                                num_warps=num_warps, hw_math=hw_math, share_calls=share_calls)
+        # (the step's unread signals stay out of the loop: scan drops them)
+        (inner, acc), ys = scan(body, (params, scen), (inner0, acc0), (noise, signals), horizon, mode=mode,
+                                block=block, num_warps=num_warps, hw_math=hw_math, share_calls=share_calls)
         if reducer is not None:
             return jax.vmap(reducer.finalize)(acc), inner[-1]
         out = {f: jnp.swapaxes(ys[f], 0, 1) for f in record}

@@ -307,7 +307,7 @@ def test_validation_through_the_fitness_program_scores_the_same(arm, monkeypatch
     out, sizes = {}, {}
     seen = []
     scan = fused.scan
-    scored = "replay" if stage == "eso" else "body_used"  # not the ESO stage's PID excitation
+    scored = "replay" if stage == "eso" else "make_batched.<locals>.body"  # not the ESO stage's PID excitation
     monkeypatch.setattr(fused, "scan", lambda body, fixed, carry, *r, **k: (
         seen.append(jax.tree_util.tree_leaves(carry)[0].shape[0]) if scored in body.__qualname__ else None,
         scan(body, fixed, carry, *r, **k))[1])
