@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import traverse_util
 
+from drsmc_jax import scalarize
 from drsmc_jax.actuator import Actuator
 from drsmc_jax.io_util import load_npz, save_npz_atomic
 
@@ -69,9 +70,28 @@ def predict(net: ActuationNet, tau_hist, qvel_hist):
     """tau_hist, qvel_hist: (..., H, nj), oldest first -> delivered torque (..., nj)."""
     x = jnp.concatenate([jnp.swapaxes(tau_hist, -1, -2), jnp.swapaxes(qvel_hist, -1, -2)], -1)  # (..., nj, 2H)
     xn = (x - net.norm.x_mean) / net.norm.x_std
+    return _mlp_op(_layers(net.params), xn) * net.norm.y_std + net.norm.y_mean
+
+
+def _layers(params) -> list:
+    """[kernel_0, bias_0, kernel_1, ...] (leading joint axis), in the MLP's layer order."""
+    names = sorted(params, key=lambda k: int(k.rsplit("_", 1)[1]))
+    return [params[n][w] for n in names for w in ("kernel", "bias")]
+
+
+def _mlp_all(layers, xn):
+    """The per-joint MLPs on normalised inputs xn (..., nj, 2H) -> (..., nj); layers as
+    `_layers` lists them."""
     model = MLP()
+    names = [f"Dense_{i}" for i in range(len(layers) // 2)]
+    params = {n: {"kernel": layers[2 * i], "bias": layers[2 * i + 1]} for i, n in enumerate(names)}
     f = jax.vmap(lambda p, xi: model.apply({"params": p}, xi), in_axes=(0, -2), out_axes=-1)
-    return f(net.params, xn) * net.norm.y_std + net.norm.y_mean
+    return f(params, xn)
+
+
+# The MLPs as one op: a GPU kernel may run them its own way (fused.NET_KERNEL: a loop over
+# the joints, the weights read from memory); elsewhere `_mlp_all` as written.
+_mlp_op = scalarize.kernel_op("mlp", _mlp_all)
 
 
 def mlp_actuator(net: ActuationNet, rated_torque) -> Actuator:
@@ -88,7 +108,12 @@ def mlp_actuator(net: ActuationNet, rated_torque) -> Actuator:
         th, vh = state
         th = jnp.concatenate([th[1:], jnp.clip(tau_cmd, -r, r)[None]], 0)
         vh = jnp.concatenate([vh[1:], qvel[None]], 0)
-        cast = lambda t: jax.tree_util.tree_map(lambda a: jnp.asarray(a, tau_cmd.dtype), t)
+        def as_dtype(a):  # concrete weights cast on the host: constants a kernel can hold in memory
+            try:
+                return np.asarray(a, tau_cmd.dtype)
+            except jax.errors.TracerArrayConversionError:
+                return a.astype(tau_cmd.dtype)
+        cast = lambda t: jax.tree_util.tree_map(as_dtype, t)  # noqa: E731
         tau = predict(net._replace(params=cast(net.params), norm=cast(net.norm)), th, vh)
         return jnp.clip(tau, -r, r), (th, vh)
 

@@ -21,6 +21,8 @@ that is not fused); callers then use `loop.make_rollout` under `vmap`.
 """
 from __future__ import annotations
 
+import contextlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -51,7 +53,8 @@ def resolve_mode(mode: str) -> str:
 
 
 def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int | None = None,
-         num_warps: int | None = None, hw_math: bool | str | None = None, share_calls: bool | str | None = None):
+         num_warps: int | None = None, hw_math: bool | str | None = None, share_calls: bool | str | None = None,
+         net_kernel: str | None = None):
     """`lax.scan` over a batch with `body`'s code rewritten per element (module doc).
 
     body(fixed, carry, x, k) -> (carry, y) is written for ONE rollout; here `fixed` and
@@ -65,14 +68,20 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
     kernel's sines (HW_MATH below); `share_calls` (True, False or "auto"; default SHARE_CALLS)
     whether the kernel pairs the calls of a shareable function (scalarize.sharing), and how
     (PAIR below; or name it: "lanes", "loop"). Paired on lanes, a program runs half the
-    rollouts (default 16 on one warp), each on two threads."""
+    rollouts (default 16 on one warp), each on two threads. `net_kernel` (default NET_KERNEL):
+    how the kernel runs the actuation network (NET_KERNEL below)."""
     mode = resolve_mode(mode)
     kernel = mode in ("pallas", "interpret")
     B = jax.tree_util.tree_leaves(carry)[0].shape[0]
     k_dtype = jnp.int32 if kernel else jnp.arange(1).dtype
     one = lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype)
     x1 = None if xs is None else jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[2:], x.dtype), xs)
-    with scalarize.marking(kernel):  # the kernel's step keeps its shareable calls as calls
+    net_kernel = NET_KERNEL if net_kernel is None else net_kernel
+    if net_kernel not in NET_KERNELS:
+        raise ValueError(f"fused.NET_KERNEL must be one of {NET_KERNELS}, got {net_kernel!r}")
+    collect = scalarize.collecting() if kernel and net_kernel != "off" else contextlib.nullcontext()
+    # the kernel's step keeps its shareable calls as calls, and its kernel ops' weights apart
+    with scalarize.marking(kernel), collect as sites:
         closed, shapes_out = jax.make_jaxpr(body, return_shape=True)(
             jax.tree_util.tree_map(one, fixed), jax.tree_util.tree_map(one, carry), x1,
             jax.ShapeDtypeStruct((), k_dtype))
@@ -112,6 +121,8 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
         pair = False  # nothing to pair (PID): one thread a rollout
     lanes = 2 if pair == "lanes" else 1
 
+    tab, make_ops = _kernel_tables(sites or [], mode)
+
     def one_step(fixed_objs, c_vecs, x_vecs, k, batch_shape):
         kk = scalarize.pack([k], ())
         with scalarize.contracting(fma, rsqrt=mode == "pallas"), scalarize.intrinsics(own), \
@@ -136,7 +147,8 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
     else:
         blk = block or (32 if B < SMALL_BATCH else 128) // lanes
         c_vecs, ys = _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds, length,
-                                  one_step, blk, num_warps or max(1, lanes * blk // 32), mode == "interpret")
+                                  one_step, blk, num_warps or max(1, lanes * blk // 32), mode == "interpret",
+                                  tab=tab, make_ops=make_ops, fma=fma)
     carry = jax.tree_util.tree_unflatten(carry_tree, _leaves(c_vecs, c_kinds, B))
     return carry, (jax.tree_util.tree_unflatten(y_tree, ys) if y_kinds else shapes_out[1])
 
@@ -224,6 +236,124 @@ PAIR = "lanes"
 # an H200 ran PID and DRSMC at about 11 and 14 % of the issue estimate, BENCHMARKS.md). Off
 # until timed (tools/fused_check.py --sync).
 SYNC_WARPS = False
+
+
+# The actuation network's MLPs in the kernel: "off", scalarized like the rest of the step,
+# each weight an immediate of its own FFMA; "loop", one loop over the joints whose body runs
+# a joint's MLP, the weights read from a table in memory, SUPER rows of it a load. Offline
+# sm_90 (PID + network, batch 1600, hardware math, BENCHMARKS.md): the step loop 181 -> 84
+# KiB of code, 11,561 -> 7,493 instructions executed a step, issue estimate 8.14 -> 7.29 us;
+# it spills more (local loads 133 -> 416 a step) and Triton compiles it 4-5x longer (22.6
+# -> 108 s on the 2-core host). Off until timed on a device (tools/fused_check.py
+# --net-kernel); the interpreter runs "loop" in CI. SUPER 4 / 16 / 32: 80 / 102 / 112 KiB,
+# compiles 135 / 72 / 45 s.
+NET_KERNELS = ("off", "loop")
+NET_KERNEL = "off"
+SUPER = 8
+
+
+def _pow2(n: int) -> int:
+    return 1 << max(0, (int(n) - 1).bit_length())
+
+
+def _kernel_tables(sites, mode):
+    """(table, make_ops) for the kernel ops traced in a step (scalarize.kernel_op): the
+    MLPs' weights as one array and make_ops(ref, z, fma) -> the handler that reads them
+    inside the kernel; (None, None) where there are none."""
+    if not sites:
+        return None, None
+    if len(sites) > 1 or sites[0][0] != "mlp":
+        raise NotImplementedError(f"fused loop: kernel ops {[n for n, _ in sites]} (one 'mlp' site is handled)")
+    tab, layout = _mlp_table(sites[0][1])
+
+    def make_ops(ref, z, fma):
+        return {"mlp": lambda site, ins: _net_kernel(ref, z, fma, layout, ins[0])}
+    return jnp.asarray(tab), make_ops
+
+
+def _mlp_table(ws):
+    """The per-joint MLPs' weights (actuation_net._layers: kernels (nj, in, out), biases
+    (nj, out)) as a table of rows of `width` values: per joint `stride` rows (a multiple of
+    SUPER), each hidden layer's kernel (a row an input) then its bias row, the output
+    layer's kernel as a row and its bias in column 0 of the next. Stored SUPER rows to a row
+    of the returned array, which ends in a zero row (the kernel's row offset, _pallas_scan).
+    Returns (array, (stride, [(inputs, outputs)] of the hidden layers, width))."""
+    ks = [np.asarray(w) for w in ws[0::2]]
+    bs = [np.asarray(w) for w in ws[1::2]]
+    if ks[-1].shape[-1] != 1:
+        raise ValueError(f"fused loop: the network's last layer has {ks[-1].shape[-1]} outputs, not 1")
+    nj = ks[0].shape[0]
+    dims = [k.shape[1:] for k in ks[:-1]]
+    width = max(16, _pow2(max(o for _, o in dims)), _pow2(ks[-1].shape[1]))
+    stride = -(-(sum(i + 1 for i, _ in dims) + 2) // SUPER) * SUPER
+    tab = np.zeros((nj * stride, width), ks[0].dtype)
+    for j in range(nj):
+        r = j * stride
+        for k, b in zip(ks[:-1], bs[:-1]):
+            n_in, n_out = k.shape[1:]
+            tab[r:r + n_in, :n_out] = k[j]
+            tab[r + n_in, :n_out] = b[j]
+            r += n_in + 1
+        tab[r, :ks[-1].shape[1]] = ks[-1][j, :, 0]
+        tab[r + 1, 0] = bs[-1][j, 0]
+    sup = tab.reshape(nj * stride // SUPER, SUPER * width)
+    sup = np.concatenate([sup, np.zeros((_pow2(len(sup) + 1) - len(sup), sup.shape[1]), sup.dtype)])
+    return sup, (stride, dims, width)
+
+
+def _net_kernel(ref, z, fma, layout, x):
+    """The per-joint MLPs on the program's rollouts: x (nj, inputs) of (block,) vectors
+    (normalised) -> [(nj,) of (block,) vectors]. One loop over the joints: its body picks
+    the joint's inputs (selects) and runs its MLP (ELU hidden layers, one linear output),
+    its weights loaded SUPER table rows at a time from row z + joint * stride / SUPER (z:
+    zero, but not known to be: loop-invariant loads were hoisted out of the step and spilled)
+    and broadcast over the block."""
+    stride, dims, width = layout
+    x = np.asarray(x, object)
+    nj = x.shape[0]
+    template = next(e for e in x.reshape(-1) if not scalarize.is_const(e))
+    dtype = template.dtype
+    vec = lambda e: jnp.full(template.shape, e, dtype) if scalarize.is_const(e) else e  # noqa: E731
+    xs = [[vec(e) for e in x[j]] for j in range(nj)]
+    from jax.experimental import pallas as pl
+    nb = template.shape[0]
+
+    def joint(j, outs):
+        base = z + j * (stride // SUPER)
+        loaded = {}
+
+        def row(r):  # the joint's table row r as `width` (block,) vectors; SUPER rows a load
+            s = r // SUPER
+            if s not in loaded:
+                loaded[s] = _split_cols(jnp.broadcast_to(ref[pl.ds(base + s, 1), :], (nb, ref.shape[1])), ref.shape[1])
+            return loaded[s][(r % SUPER) * width:(r % SUPER + 1) * width]
+
+        def pick(vals):  # vals[j], the joint's own
+            v = vals[-1]
+            for jj in range(nj - 2, -1, -1):
+                v = jnp.where(j == jj, vals[jj], v)
+            return v
+        h = [pick([xs[jj][i] for jj in range(nj)]) for i in range(x.shape[1])]
+        r = 0
+        for n_in, n_out in dims:
+            acc = row(r + n_in)[:n_out]
+            for i in range(n_in):
+                wi = row(r + i)
+                acc = [fma(h[i], wi[o], acc[o]) for o in range(n_out)]
+            h = [jnp.where(a > 0, a, scalarize.intrinsic("expm1", jnp.minimum(a, 0), dtype)) for a in acc]
+            r = r + n_in + 1
+        y = row(r + 1)[0]
+        wo = row(r)
+        for i, hi in enumerate(h):
+            y = fma(hi, wo[i], y)
+        return tuple(jnp.where(j == jj, y, o) for jj, o in enumerate(outs))
+
+    zero = jnp.zeros(template.shape, dtype)
+    out = jax.lax.fori_loop(0, nj, joint, (zero,) * nj)
+    res = np.empty(nj, object)
+    for j in range(nj):
+        res[j] = out[j]
+    return [res]
 
 
 def _objs(vecs, kinds) -> list:
@@ -314,7 +444,7 @@ def _join_cols(vecs):
 
 
 def _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds, length, one_step, block,
-                 num_warps, interpret):
+                 num_warps, interpret, tab=None, make_ops=None, fma=None):
     """The whole scan as one pallas_call: program i runs rollouts [i*block, (i+1)*block).
     Inputs are packed per storage dtype as (Bp, R) arrays (xs and ys: (length, Bp, R)),
     one rollout's values contiguous, and moved in (block, w) chunks (CHUNK above)."""
@@ -388,24 +518,34 @@ def _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds
         it = iter(refs)
         r_in = {d: next(it) for d in in_keys}
         r_x = {d: next(it) for d in x_keys}
+        r_tab = next(it) if tab is not None else None
         r_c = {d: next(it) for d in c_keys}
         r_y = {d: next(it) for d in y_keys}
         b0 = pl.program_id(0) * block
         vals = read(r_in, in_shape, in_slots, dtypes_in, b0)
         fixed_objs = _objs(vals[:n_fixed], fixed_kinds)
 
-        def body(k, c_vecs):
+        def body(k, carry):
+            # with a weights table, a row offset carried from step to step, read from the
+            # table's zero row: its loads then stay in the step (hoisted out of the loop, the
+            # network's weights took registers and spilled, offline sm_90)
+            c_vecs, z = carry if tab is not None else (carry, None)
             k = k.astype(jnp.int32)
             if SYNC_WARPS and not interpret:
                 from jax.experimental.pallas import triton as plgpu
                 plgpu.debug_barrier()
             x_vecs = read(r_x, x_shape, x_slots, dtypes_x, b0, k) if x_slots else []
-            c_vecs, y_vecs = one_step(fixed_objs, c_vecs, x_vecs, k, (block,))
+            with scalarize.kernel_ops(make_ops(r_tab, z, fma) if tab is not None else {}):
+                c_vecs, y_vecs = one_step(fixed_objs, c_vecs, x_vecs, k, (block,))
             if y_slots:
                 write(r_y, y_shape, y_slots, y_vecs, b0, k)
-            return c_vecs
+            if tab is None:
+                return c_vecs
+            return c_vecs, z + r_tab[tab.shape[0] - 1 + z, 0].astype(jnp.int32)
 
-        c_vecs = jax.lax.fori_loop(0, length, body, tuple(vals[n_fixed:]))
+        c0 = tuple(vals[n_fixed:])
+        out = jax.lax.fori_loop(0, length, body, c0 if tab is None else (c0, jnp.int32(0)))
+        c_vecs = out if tab is None else out[0]
         write(r_c, c_shape, c_slots, c_vecs, b0)
 
     kw = {}
@@ -416,9 +556,9 @@ def _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds
         [jax.ShapeDtypeStruct((length, Bp, w * n), d) for d, (w, n) in y_shape.items()]
     outs = pl.pallas_call(kernel, grid=(Bp // block,), out_shape=out_shape, interpret=interpret,
                           name=KERNEL_NAME, **kw)(
-        *[in_arr[d] for d in in_keys], *[x_arr[d] for d in x_keys])
+        *[in_arr[d] for d in in_keys], *[x_arr[d] for d in x_keys], *([] if tab is None else [tab]))
     c_out = dict(zip(c_keys, outs[:len(c_keys)]))
-    y_out = dict(zip(y_keys, outs[len(c_keys):]))
+    y_out = dict(zip(y_keys, outs[len(c_keys):len(c_keys) + len(y_keys)]))
 
     c_vecs = [_decode(c_out[st][:B, col], d) for (st, col), d in zip(c_slots, kind_of(c_kinds))]
     ys, i = [], 0
@@ -433,7 +573,8 @@ def _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds
 def make_batched(arm, controller, horizon: int, *, sensor, reducer: loop.Reducer | None = None,
                  record=(), actuator=None, q_bound: float = loop.Q_BOUND, dq_bound: float = loop.DQ_BOUND,
                  mode: str = "auto", block: int | None = None, num_warps: int | None = None,
-                 hw_math: bool | str | None = None, share_calls: bool | str | None = None):
+                 hw_math: bool | str | None = None, share_calls: bool | str | None = None,
+                 net_kernel: str | None = None):
     """`run(params, scenario)` for a batch: every leaf of params and scenario has the batch
     on axis 0 (rollout i runs params[i] on scenario[i]). With `reducer`, returns
     (reducer.finalize(acc), diverged) like `jax.vmap(loop.make_rollout(..., reducer=...))`;
@@ -468,7 +609,8 @@ def make_batched(arm, controller, horizon: int, *, sensor, reducer: loop.Reducer
         signals = jax.vmap(lambda k: jax.vmap(lambda s: loop.time_signals(s, k * arm.dt))(scen))(ks)
         # (the step's unread signals stay out of the loop: scan drops them)
         (inner, acc), ys = scan(body, (params, scen), (inner0, acc0), (noise, signals), horizon, mode=mode,
-                                block=block, num_warps=num_warps, hw_math=hw_math, share_calls=share_calls)
+                                block=block, num_warps=num_warps, hw_math=hw_math, share_calls=share_calls,
+                                net_kernel=net_kernel)
         if reducer is not None:
             return jax.vmap(reducer.finalize)(acc), inner[-1]
         out = {f: jnp.swapaxes(ys[f], 0, 1) for f in record}

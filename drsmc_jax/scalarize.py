@@ -54,6 +54,8 @@ class _State(threading.local):
         self.intrinsics = {}
         self.sharing = False
         self.marking = False
+        self.tables = None  # kernel ops' constants, per site, while `collecting`
+        self.ops = {}  # kernel op name -> handler(site, ins), within `kernel_ops`
 
 
 _ctx = _State()
@@ -72,6 +74,13 @@ def intrinsics(fns: dict):
         _ctx.intrinsics = old
 
 
+def intrinsic(name: str, x, dtype):
+    """The elementwise primitive `name` on array x as `intrinsics` gives it, else jnp's."""
+    f = _ctx.intrinsics.get(name)
+    y = f(x, dtype) if f is not None else None
+    return getattr(jnp, name)(x) if y is None else y
+
+
 SHARED = "shared__"  # name prefix of a call `evaluate` may run once for two call sites
 
 
@@ -88,6 +97,65 @@ def shareable(fn):
         return jitted(*args) if _ctx.marking else fn(*args)
     site.__name__ = fn.__name__
     return site
+
+
+KOP = "kop__"  # name prefix of a kernel op's call: kop__<name>__<site>
+
+
+def kernel_op(name: str, fn):
+    """fn(weights, *args) as a kernel op: inside `collecting` (a kernel's step being traced)
+    a jitted call named kop__<name>__<site> whose `weights` (concrete arrays) are recorded
+    for the site, so a kernel can hold them in memory and run the op its own way
+    (`kernel_ops`); elsewhere fn itself, inlined."""
+    def op(weights, *args):
+        tables = _ctx.tables
+        if tables is None:
+            return fn(weights, *args)
+        site = len(tables)
+        tables.append((name, [np.asarray(w) for w in weights]))
+        n = len(args)
+
+        def call(*a):
+            return fn(list(a[n:]), *a[:n])
+        call.__name__ = call.__qualname__ = f"{KOP}{name}__{site}"
+        return jax.jit(call)(*args, *weights)
+    return op
+
+
+@contextlib.contextmanager
+def collecting():
+    """Within this block, `kernel_op` calls trace as named calls; yields the list of their
+    (name, weights), one entry a site in trace order."""
+    old = _ctx.tables
+    _ctx.tables = []
+    try:
+        yield _ctx.tables
+    finally:
+        _ctx.tables = old
+
+
+@contextlib.contextmanager
+def kernel_ops(handlers: dict):
+    """Within this block, `evaluate` runs a kernel op's call named in `handlers` as
+    handlers[name](site, ins) -> outputs (object arrays); ins are the op's args (not its
+    weights, which the handler holds). Other calls are evaluated as written."""
+    old = _ctx.ops
+    _ctx.ops = dict(handlers)
+    try:
+        yield
+    finally:
+        _ctx.ops = old
+
+
+def _kernel_op_of(eqn):
+    """(name, site) of a kernel op's call, or None."""
+    if eqn.primitive.name not in ("pjit", "jit"):
+        return None
+    full = str(eqn.params.get("name", ""))
+    if not full.startswith(KOP):
+        return None
+    name, site = full[len(KOP):].rsplit("__", 1)
+    return name, int(site)
 
 
 @contextlib.contextmanager
@@ -444,6 +512,9 @@ def _eqn(eqn, ins) -> list:
         ins = [np.broadcast_to(x, shape) for x in ins]
         return [_map(lambda *e: _bind_elementwise(prim, avals_in, aval_out, e, p), *ins)]
     if name in _CALLS:
+        kop = _kernel_op_of(eqn) if _ctx.ops else None
+        if kop is not None and kop[0] in _ctx.ops:
+            return _ctx.ops[kop[0]](kop[1], ins)
         jaxpr, consts = _sub_jaxpr(eqn)
         if name == "custom_vjp_call":
             ins = ins[:len(jaxpr.invars)] if len(ins) > len(jaxpr.invars) else ins

@@ -198,9 +198,12 @@ def test_kernel_takes_the_hardware_exp_for_the_network(cfg, setup, monkeypatch):
     own = dict(fused._HW_MATH, expm1=lambda x, dtype: calls.append(dtype))  # None: lowered as before
     monkeypatch.setattr(fused, "_HW_MATH", own)
     act = an.mlp_actuator(_tiny_net(a), a.rated_torque)
-    jax.jit(fused.make_batched(a, c, 3, sensor=sensor, reducer=red, actuator=act, mode="pallas", hw_math=True)).trace(
-        p, sc).lower(lowering_platforms=("cuda",))
-    assert len(calls) == a.nj * sum(an.HIDDEN)  # every ELU of every joint, traced once for the loop
+    for nk, want in (("off", a.nj * sum(an.HIDDEN)), ("loop", sum(an.HIDDEN))):
+        calls.clear()
+        jax.jit(fused.make_batched(a, c, 3, sensor=sensor, reducer=red, actuator=act, mode="pallas", hw_math=True,
+                                   net_kernel=nk)).trace(p, sc).lower(lowering_platforms=("cuda",))
+        # every ELU of every joint, traced once for the loop; as a loop over the joints, one joint's
+        assert len(calls) == want, nk
     assert fused._HW_MATH["expm1"](jnp.zeros(4), jnp.float64) is None
 
 
@@ -240,7 +243,9 @@ def test_kernel_moves_its_data_in_few_accesses():
 
 
 def test_network_actuator_in_the_fused_loop(cfg, setup):
-    """The twin's actuation MLP (Sec. 3.2) scalarizes too: its weights fold in as constants."""
+    """The twin's actuation MLP (Sec. 3.2) in the fused loop: scalarized in the XLA loop (its
+    weights fold in as constants), and in the kernel (the interpreter) as one loop over the
+    joints reading its weights from a table (fused.NET_KERNEL "loop"), against the vmapped scan."""
     from drsmc_jax import actuation_net as an
     arms, sc, _, sensor = setup
     a = arms["fused"]
@@ -250,9 +255,11 @@ def test_network_actuator_in_the_fused_loop(cfg, setup):
     c = controllers.make("pid", a)
     p = _batched_gains(cfg, c, a, sc.q0.shape[0])
     (J0, _), d0 = jax.jit(jax.vmap(loop.make_rollout(a, c, n, sensor=sensor, reducer=red, actuator=act)))(p, sc)
-    (J, _), d = jax.jit(fused.make_batched(a, c, n, sensor=sensor, reducer=red, actuator=act, mode="xla"))(p, sc)
-    np.testing.assert_allclose(np.asarray(J), np.asarray(J0), rtol=1e-10)
-    np.testing.assert_array_equal(np.asarray(d), np.asarray(d0))
+    for mode, nk in (("xla", None), ("interpret", "loop")):
+        (J, _), d = jax.jit(fused.make_batched(a, c, n, sensor=sensor, reducer=red, actuator=act, mode=mode,
+                                               net_kernel=nk))(p, sc)
+        np.testing.assert_allclose(np.asarray(J), np.asarray(J0), rtol=1e-10, err_msg=mode)
+        np.testing.assert_array_equal(np.asarray(d), np.asarray(d0))
 
 
 def test_ga_makes_the_same_choices_with_the_fused_loop(arm):
@@ -543,7 +550,7 @@ def test_drsmc_kernel_runs_the_two_dynamics_as_one_piece_of_code(cfg, setup, mon
     paired, pallas_scan = scalarize._paired_call, fused._pallas_scan
     monkeypatch.setattr(scalarize, "_paired_call", lambda eqn, a, b: (pairs.append(eqn.params["name"]),
                                                                         paired(eqn, a, b))[1])
-    monkeypatch.setattr(fused, "_pallas_scan", lambda *a: (blocks.append(a[-3:-1]), pallas_scan(*a))[1])
+    monkeypatch.setattr(fused, "_pallas_scan", lambda *a, **k: (blocks.append(a[-3:-1]), pallas_scan(*a, **k))[1])
     arms, sc, red, sensor = setup
     a = arms["fused"]
     assert fused.SHARE_CALLS == "auto"

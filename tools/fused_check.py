@@ -42,6 +42,9 @@ def main():
                          "the TD's apart (td.SHARE_FHAN off), not the MJX scan")
     ap.add_argument("--actuator", default="ideal", choices=("ideal", "mlp"), help="actuator in every loop")
     ap.add_argument("--net", default=None, help="with --actuator mlp: an actuation network file (train.train_actuator)")
+    ap.add_argument("--net-kernel", action="store_true",
+                    help="with --actuator mlp: also the kernel with the network the other way (fused.NET_KERNEL: "
+                         "'off' or 'loop', whichever is not the default)")
     args = ap.parse_args()
     compile_cache.enable()  # a second run of the same kernels (under a profiler) skips their compiles
     cfg = cfglib.load_config()
@@ -80,6 +83,10 @@ def main():
             for hw, tag in ((False, "libdevice"), (True, "hardware")):
                 runs[f"fused loop, {tag} sin/cos{'/expm1' if act else ''}"] = jax.jit(fused.make_batched(
                     arm, ctrl, T, sensor=sensor, reducer=red, actuator=act, mode=args.mode, hw_math=hw))
+        if args.net_kernel and act is not None:  # the other of the two, beside the default's row(s)
+            nk = "loop" if fused.NET_KERNEL == "off" else "off"
+            runs[f"fused loop, network {nk}"] = jax.jit(fused.make_batched(
+                arm, ctrl, T, sensor=sensor, reducer=red, actuator=act, mode=args.mode, net_kernel=nk))
         for blk in [None] * args.sync + [int(b) for b in args.blocks.split(",") if b]:
             if blk is not None:
                 runs[f"fused loop block {blk}"] = jax.jit(fused.make_batched(

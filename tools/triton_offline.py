@@ -143,6 +143,8 @@ def main():
     ap.add_argument("--fhan-apart", action="store_true", help="the TD's two fhan calls apart (td.SHARE_FHAN off)")
     ap.add_argument("--actuator", default="ideal", choices=("ideal", "mlp"),
                     help="mlp: an actuation network (actuation_net's shape, random weights) in the loop")
+    ap.add_argument("--net-kernel", default=None, choices=("off", "loop"),
+                    help="how the kernel runs the actuation network (fused.NET_KERNEL; default its own)")
     args = ap.parse_args()
     got = _capture_triton()
     from drsmc_jax import config as cfglib, controllers, fused, objectives, tune
@@ -152,6 +154,7 @@ def main():
     fused.HW_MATH = args.hw_math
     fused.SHARE_CALLS = not args.apart  # whatever the batch ("auto" pairs below fused.SMALL_BATCH only)
     fused.PAIR = args.pair or fused.PAIR
+    fused.NET_KERNEL = args.net_kernel or fused.NET_KERNEL
     from drsmc_jax import td
     td.SHARE_FHAN = not args.fhan_apart
     cfg = cfglib.load_config()
@@ -168,7 +171,8 @@ def main():
     out = args.keep or tempfile.mkdtemp()
     os.makedirs(out, exist_ok=True)
     print(f"sm_90, batch {B}, horizon {T}, block {args.block or 'default'}, chunk {fused.CHUNK}, "
-          f"{'hardware' if args.hw_math else 'libdevice'} sin/cos, actuator {args.actuator}, "
+          f"{'hardware' if args.hw_math else 'libdevice'} sin/cos, actuator {args.actuator}"
+          f"{' (network: ' + fused.NET_KERNEL + ')' if args.actuator == 'mlp' else ''}, "
           f"dynamics {'apart' if args.apart else 'paired on ' + fused.PAIR}{', fhan apart' if args.fhan_apart else ''}, "
           f"jax {jax.__version__}")
     for name in args.controllers.split(","):
