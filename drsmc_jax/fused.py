@@ -97,8 +97,8 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
     c_kinds = [(x.shape[1:], x.dtype) for x in carry_leaves]
     y_kinds = [(y.shape, y.dtype) for y in y_shapes]
     x_kinds = [(x.shape[2:], x.dtype) for x in x_leaves]
-    x_unused = [scalarize.pack([scalarize.constant(0, x.dtype)] * int(np.prod(x.shape[2:])), x.shape[2:])
-                for x in x_all]
+    x_unused = [None if u else scalarize.pack([scalarize.constant(0, x.dtype)] * int(np.prod(x.shape[2:])),
+                                              x.shape[2:]) for x, u in zip(x_all, x_used)]
     n_c = sum(int(np.prod(s)) for s, _ in c_kinds)
 
     def x_objs(x_vecs):  # every x leaf's object, the unused ones zeros
@@ -121,7 +121,7 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
         pair = False  # nothing to pair (PID): one thread a rollout
     lanes = 2 if pair == "lanes" else 1
 
-    tab, make_ops = _kernel_tables(sites or [], mode)
+    tab, make_ops = _kernel_tables(sites or [], fma)
 
     def one_step(fixed_objs, c_vecs, x_vecs, k, batch_shape):
         kk = scalarize.pack([k], ())
@@ -148,7 +148,7 @@ def scan(body, fixed, carry, xs, length: int, *, mode: str = "auto", block: int 
         blk = block or (32 if B < SMALL_BATCH else 128) // lanes
         c_vecs, ys = _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds, length,
                                   one_step, blk, num_warps or max(1, lanes * blk // 32), mode == "interpret",
-                                  tab=tab, make_ops=make_ops, fma=fma)
+                                  tab=tab, make_ops=make_ops)
     carry = jax.tree_util.tree_unflatten(carry_tree, _leaves(c_vecs, c_kinds, B))
     return carry, (jax.tree_util.tree_unflatten(y_tree, ys) if y_kinds else shapes_out[1])
 
@@ -256,17 +256,17 @@ def _pow2(n: int) -> int:
     return 1 << max(0, (int(n) - 1).bit_length())
 
 
-def _kernel_tables(sites, mode):
+def _kernel_tables(sites, fma):
     """(table, make_ops) for the kernel ops traced in a step (scalarize.kernel_op): the
-    MLPs' weights as one array and make_ops(ref, z, fma) -> the handler that reads them
-    inside the kernel; (None, None) where there are none."""
+    MLPs' weights as one array and make_ops(ref, z) -> the handler that reads them inside
+    the kernel (its multiply-adds as `fma`); (None, None) where there are none."""
     if not sites:
         return None, None
     if len(sites) > 1 or sites[0][0] != "mlp":
         raise NotImplementedError(f"fused loop: kernel ops {[n for n, _ in sites]} (one 'mlp' site is handled)")
     tab, layout = _mlp_table(sites[0][1])
 
-    def make_ops(ref, z, fma):
+    def make_ops(ref, z):
         return {"mlp": lambda site, ins: _net_kernel(ref, z, fma, layout, ins[0])}
     return jnp.asarray(tab), make_ops
 
@@ -349,11 +349,7 @@ def _net_kernel(ref, z, fma, layout, x):
         return tuple(jnp.where(j == jj, y, o) for jj, o in enumerate(outs))
 
     zero = jnp.zeros(template.shape, dtype)
-    out = jax.lax.fori_loop(0, nj, joint, (zero,) * nj)
-    res = np.empty(nj, object)
-    for j in range(nj):
-        res[j] = out[j]
-    return [res]
+    return [scalarize.pack(list(jax.lax.fori_loop(0, nj, joint, (zero,) * nj)), (nj,))]
 
 
 def _objs(vecs, kinds) -> list:
@@ -425,7 +421,7 @@ def _chunks(n: int) -> tuple[int, int]:
     """(values per access, accesses) for n values: power-of-2 widths (Triton's split/join)."""
     if n == 0:
         return 1, 0
-    w = min(CHUNK, 1 << (n - 1).bit_length())
+    w = min(CHUNK, _pow2(n))
     return w, -(-n // w)
 
 
@@ -444,7 +440,7 @@ def _join_cols(vecs):
 
 
 def _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds, length, one_step, block,
-                 num_warps, interpret, tab=None, make_ops=None, fma=None):
+                 num_warps, interpret, tab=None, make_ops=None):
     """The whole scan as one pallas_call: program i runs rollouts [i*block, (i+1)*block).
     Inputs are packed per storage dtype as (Bp, R) arrays (xs and ys: (length, Bp, R)),
     one rollout's values contiguous, and moved in (block, w) chunks (CHUNK above)."""
@@ -535,7 +531,7 @@ def _pallas_scan(fixed_leaves, carry_leaves, x_leaves, c_kinds, x_kinds, y_kinds
                 from jax.experimental.pallas import triton as plgpu
                 plgpu.debug_barrier()
             x_vecs = read(r_x, x_shape, x_slots, dtypes_x, b0, k) if x_slots else []
-            with scalarize.kernel_ops(make_ops(r_tab, z, fma) if tab is not None else {}):
+            with scalarize.kernel_ops(make_ops(r_tab, z) if tab is not None else {}):
                 c_vecs, y_vecs = one_step(fixed_objs, c_vecs, x_vecs, k, (block,))
             if y_slots:
                 write(r_y, y_shape, y_slots, y_vecs, b0, k)
