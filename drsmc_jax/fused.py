@@ -244,9 +244,10 @@ SYNC_WARPS = False
 # sm_90 (PID + network, batch 1600, hardware math, BENCHMARKS.md): the step loop 181 -> 84
 # KiB of code, 11,561 -> 7,493 instructions executed a step, issue estimate 8.14 -> 7.29 us;
 # it spills more (local loads 133 -> 416 a step) and Triton compiles it 4-5x longer (22.6
-# -> 108 s on the 2-core host). Off until timed on a device (tools/fused_check.py
-# --net-kernel); the interpreter runs "loop" in CI. SUPER 4 / 16 / 32: 80 / 102 / 112 KiB,
-# compiles 135 / 72 / 45 s.
+# -> 108 s on the 2-core host). Timed on one H200 (batch 1600, 2026-12-22, tools/fused_check.py
+# --net-kernel): PID + network 37.0 -> 34.1 us a step, DRSMC + network 45.6 -> 46.8 us, its
+# build 2x / 1.5x longer, so "off" stays the default; the interpreter runs "loop" in CI.
+# SUPER 4 / 16 / 32: 80 / 102 / 112 KiB, compiles 135 / 72 / 45 s.
 NET_KERNELS = ("off", "loop")
 NET_KERNEL = "off"
 SUPER = 8
