@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from drsmc_jax import config as cfglib
+from drsmc_jax.gains import save_gains
 from train import simulate
 
 
@@ -83,6 +84,24 @@ def test_compare_all_four_track_the_square_wave(tmp_path, capsys):
     js = json.loads((tmp_path / "compare_square_default.json").read_text())
     assert set(js["paper"]) == set(js["raw"]) == {"pid", "ladrc", "smc", "drsmc"}
     assert js["units"]["settling_time"] == "s"
+
+
+def test_compare_compiled_ahead_takes_gains_files_without_a_recompile(tmp_path, capsys):
+    # pipeline --controller all compiles the comparison while the tunes run: the files' gains
+    # must reach that program with the defaults' shapes (no second trace) and score the same
+    cfg = cfglib.load_config(overrides=["scenario.square.horizon_s=0.2"])
+    arm = cfglib.arm_from_config(cfg)
+    prog, task = simulate.compare_ahead(cfg, arm, ["square"])["square"]
+    _, ahead, _ = task()
+    for c in prog.ctrls:
+        save_gains(tmp_path / f"{c.name}.json", c, cfglib.default_gains(cfg, c, arm.nj, arm), arm.joint_names)
+    per = simulate.compare(cfg, arm, "square", out=tmp_path, gains_dir=tmp_path, program=prog)
+    assert prog.run._cache_size() == 1
+    assert "(compiled ahead)" in capsys.readouterr().out
+    for conv in ("paper", "raw"):
+        for name in prog.names:
+            for k, v in per[conv][name].items():
+                np.testing.assert_array_equal(np.asarray(v), np.asarray(ahead[conv][name][k]), err_msg=f"{name} {k}")
 
 
 def test_gains_files_of_two_tuning_runs_get_distinct_output_names(tmp_path):

@@ -4,7 +4,8 @@
 # logged with its duration (JAX_LOG_COMPILES):
 #   COLD_LIMIT=300 WARM_LIMIT=200 bash tools/device_compiles.sh   (PIPE_CTRL, PIPE_ARGS; a limit of 0 skips the run)
 # PIPE_AHEAD=0 runs it without the compiles ahead, PIPE_AHEAD=guard with the guard's alone
-# (tune.api.AHEAD_STAGES off); PIPE_CACHE names the cache folder (a fresh one for each side of an
+# (tune.api.AHEAD_STAGES off), PIPE_AHEAD=nocompare without the four-controller comparison's
+# (train.pipeline.COMPARE_AHEAD off); PIPE_CACHE names the cache folder (a fresh one for each side of an
 # A/B); PIPE_CTRL=all tunes the four controllers.
 # CHECK_LIMIT=150 first times the DRSMC kernel with libdevice's and the GPU's own sines
 # (tools/fused_check.py --hw-math; CHECK_ARGS=--share: with its dynamics paired and apart) beside
@@ -22,6 +23,9 @@ tag=${PIPE_AHEAD:+_ahead$PIPE_AHEAD}  # in the runs' folder and log names, so th
 pipe=(-m train.pipeline)  # PIPE_AHEAD=0: without the guard's compiles ahead (tune.api.PRECOMPILE off)
 [ "${PIPE_AHEAD:-1}" = 0 ] && pipe=(-c "from drsmc_jax.tune import api; api.PRECOMPILE = False
 from train import common, pipeline; common.entry(pipeline.main)")
+# PIPE_AHEAD=nocompare: everything ahead but --controller all's comparison (train.pipeline.COMPARE_AHEAD)
+[ "${PIPE_AHEAD:-1}" = nocompare ] && pipe=(-c "from train import common, pipeline; pipeline.COMPARE_AHEAD = False
+common.entry(pipeline.main)")
 # PIPE_AHEAD=guard: the guard's programs ahead but not the stages' fitness nor the next controller's
 [ "${PIPE_AHEAD:-1}" = guard ] && pipe=(-c "from drsmc_jax.tune import api; api.AHEAD_STAGES = False
 from train import common, pipeline; common.entry(pipeline.main)")

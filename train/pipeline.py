@@ -59,18 +59,32 @@ def run_one(args, cfg, arm, settings, sharding, controller: str, actuator=None, 
     return results.get(controller) or list(results.values())[-1]
 
 
+# With --controller all, the comparison's rollouts compile in threads while the controllers
+# after the first tune (where tune.compiles_ahead(): not on the CPU). Cold, they took 80 s
+# of a 191 s four-controller run on one H100 (2026-12-22).
+COMPARE_AHEAD = True
+
+
 def main(argv=None):
     args = build_parser(controllers.names()).parse_args(argv)
     cfg, arm, settings, sharding = tuning_cli.setup(args)
     names = controllers.names() if args.controller == "all" else (args.controller,)
     act, act_id = tuning_cli.load_actuator(args.net, arm) if args.net else (None, "")
+    compare_on = ("square", "disturbance") if args.controller == "all" else ()
+    programs, workers = {}, []
     with tune.shared_scorers():  # a controller's programs traced ahead serve its own pipeline
-        results = {n: run_one(args, cfg, arm, settings, sharding, n, act, act_id, then=nxt)
-                   for n, nxt in zip(names, names[1:] + (None,))}
-    if args.controller == "all":
-        for scen in ("square", "disturbance"):
-            simulate.compare(cfg, arm, scen, out=args.out, gains_dir=args.out, config_file=args.config,
-                             overrides=args.set)
+        results = {}
+        for i, (n, nxt) in enumerate(zip(names, names[1:] + (None,))):
+            results[n] = run_one(args, cfg, arm, settings, sharding, n, act, act_id, then=nxt)
+            if i == 0 and compare_on and COMPARE_AHEAD and tune.compiles_ahead():
+                ahead = simulate.compare_ahead(cfg, arm, compare_on)
+                programs = {s: prog for s, (prog, _) in ahead.items()}
+                workers = tune.compile_ahead([task for _, task in ahead.values()])
+    for w in workers:
+        w.join()
+    for scen in compare_on:
+        simulate.compare(cfg, arm, scen, out=args.out, gains_dir=args.out, config_file=args.config,
+                         overrides=args.set, program=programs.get(scen))
     return results
 
 

@@ -38,6 +38,7 @@ if __name__ == "__main__" and common.help_requested():
 
 import pathlib  # noqa: E402
 import time  # noqa: E402
+from typing import Callable, NamedTuple  # noqa: E402
 
 import drsmc_jax  # noqa: E402,F401  (sets the CPU XLA flag before JAX starts)
 import jax  # noqa: E402
@@ -104,40 +105,75 @@ def _plot_marks(cfg, scenario: str, arm) -> dict:
     return {"rated": np.asarray(arm.rated_torque), "band": band, "onset": onset}
 
 
-def compare(cfg, arm, scenario_name: str, *, out, gains_dir=None, seed: int = 0, config_file=None,
-            overrides=()) -> dict:
-    """Every registered controller on `scenario_name` in one batched rollout (gains from
-    <gains_dir>/<controller>.json where present, else the config's); prints the tables,
-    writes the plot and the metrics JSON to `out`. {convention: {controller: metrics}}."""
-    run_info = {"scenario": scenario_name, "config_file": config_file, "overrides": overrides, "noise_seed": seed}
+class CompareProgram(NamedTuple):
+    """The batched rollout of every registered controller on one scenario (compare_program)."""
+    run: Callable      # jit(vmap(rollout)) over ((controller index, gains tuple), scenario)
+    scenario: object
+    horizon: int
+    ctrls: tuple
+    names: tuple
+
+
+def compare_program(cfg, arm, scenario_name: str, seed: int = 0) -> CompareProgram:
     scenario, horizon = cfglib.scenario_from_config(cfg, scenario_name, arm, jax.random.PRNGKey(seed))
     sensor = cfglib.sensor_from_config(cfg)
-    names = controllers.names()
+    names = tuple(controllers.names())
     ctrls = tuple(controllers.make(n, arm) for n in names)
+    run = make_rollout(arm, combine(ctrls), horizon, sensor=sensor,
+                       record=("q", "dq", "q_ref", "q_meas", "q_law", "dq_law", "tau", "tau_cmd"))
+    return CompareProgram(jax.jit(jax.vmap(run, in_axes=((0, None), None))), scenario, horizon, ctrls, names)
+
+
+def _compare_scores(prog: CompareProgram, params, cfg, arm, scenario_name: str):
+    """Run `prog` on `params` (one gains set per controller) and score both conventions:
+    (traces by name, {convention: {name: metrics}}, wall seconds of the rollout)."""
+    t0 = time.perf_counter()
+    tr = jax.block_until_ready(prog.run((jax.numpy.arange(len(prog.ctrls)), tuple(params)), prog.scenario))
+    wall = time.perf_counter() - t0
+    sc_cfg = cfglib.scenario_spec(cfg, scenario_name)
+    traces = {n: _member(tr, i) for i, n in enumerate(prog.names)}
+    # the tuner's J_e weights (load_config checked their types); each table scores its own errors
+    law_w, rated = objectives.law_weights(cfg["tune"]["law_weights"]), np.asarray(arm.rated_torque)
+    per = {c: {n: evaluate.scenario_metrics(traces[n], sc_cfg, arm.dt, c, law_w, rated) for n in prog.names}
+           for c in evaluate.CONVENTIONS}
+    return traces, per, wall
+
+
+def compare_ahead(cfg, arm, scenario_names, seed: int = 0) -> dict:
+    """Build each scenario's CompareProgram and a task that compiles it, and the metrics'
+    programs, by running it once on the config's gains (the shapes tuned gains have).
+    {scenario: (program, task)}; pass the program to compare(program=) once the task ran."""
+    out = {}
+    for name in scenario_names:
+        prog = compare_program(cfg, arm, name, seed)
+        defaults = [cfglib.default_gains(cfg, c, arm.nj, arm) for c in prog.ctrls]
+        out[name] = (prog, lambda prog=prog, d=defaults, name=name: _compare_scores(prog, d, cfg, arm, name))
+    return out
+
+
+def compare(cfg, arm, scenario_name: str, *, out, gains_dir=None, seed: int = 0, config_file=None,
+            overrides=(), program: CompareProgram | None = None) -> dict:
+    """Every registered controller on `scenario_name` in one batched rollout (gains from
+    <gains_dir>/<controller>.json where present, else the config's); prints the tables,
+    writes the plot and the metrics JSON to `out`. {convention: {controller: metrics}}.
+    `program`: compare_program(cfg, arm, scenario_name, seed), built (and compiled) before."""
+    run_info = {"scenario": scenario_name, "config_file": config_file, "overrides": overrides, "noise_seed": seed}
+    ahead = program is not None
+    prog = program if ahead else compare_program(cfg, arm, scenario_name, seed)
+    names, horizon = prog.names, prog.horizon
     params, sources = [], {}
     if gains_dir and not pathlib.Path(gains_dir).is_dir():
         raise FileNotFoundError(f"--gains-dir: no such folder '{gains_dir}'")
-    for c in ctrls:
+    for c in prog.ctrls:
         f = pathlib.Path(gains_dir) / f"{c.name}.json" if gains_dir else None
         found = f is not None and f.is_file()
         if f is not None and not found:
             print(f"{c.name}: no {f}, using the config's default gains")
         params.append(load_gains(f, c, arm) if found else cfglib.default_gains(cfg, c, arm.nj, arm))
         sources[c.name] = str(f) if found else f"config [gains.{c.name}]"
-    run = make_rollout(arm, combine(ctrls), horizon, sensor=sensor,
-                       record=("q", "dq", "q_ref", "q_meas", "q_law", "dq_law", "tau", "tau_cmd"))
-    run = jax.jit(jax.vmap(run, in_axes=((0, None), None)))
-    t0 = time.perf_counter()
-    tr = jax.block_until_ready(run((jax.numpy.arange(len(ctrls)), tuple(params)), scenario))
-    wall = time.perf_counter() - t0
-    sc_cfg = cfglib.scenario_spec(cfg, scenario_name)
-    traces = {n: _member(tr, i) for i, n in enumerate(names)}
-    # the tuner's J_e weights (load_config checked their types); each table scores its own errors
-    law_w, rated = objectives.law_weights(cfg["tune"]["law_weights"]), np.asarray(arm.rated_torque)
-    per = {c: {n: evaluate.scenario_metrics(traces[n], sc_cfg, arm.dt, c, law_w, rated) for n in names}
-           for c in evaluate.CONVENTIONS}
+    traces, per, wall = _compare_scores(prog, params, cfg, arm, scenario_name)
     print(f"compare on '{scenario_name}' ({horizon} steps, {len(names)} controllers in one batched rollout, "
-          f"{wall:.1f}s incl. compile; means over {arm.nj} joints)")
+          f"{wall:.1f}s{' (compiled ahead)' if ahead else ' incl. compile'}; means over {arm.nj} joints)")
     print("\n\n".join(evaluate.format_compare_table(per[c], c) for c in evaluate.CONVENTIONS))
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -430,6 +430,12 @@ def ahead_tasks(arm, cfg: dict, controller: str, settings: TuneSettings, base, *
 AHEAD_STAGES = "auto"
 
 
+def compiles_ahead() -> bool:
+    """Whether pipelines run programs ahead in threads beyond the guard's (PRECOMPILE and
+    AHEAD_STAGES): callers with programs of their own to warm ahead follow the same rule."""
+    return PRECOMPILE and _stages_ahead()
+
+
 def _stages_ahead() -> bool:
     if AHEAD_STAGES == "auto":
         return jax.default_backend() != "cpu"
