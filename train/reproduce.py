@@ -64,6 +64,7 @@ import platform  # noqa: E402
 import shutil  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
+from typing import NamedTuple  # noqa: E402
 
 import drsmc_jax  # noqa: E402,F401  (sets the CPU XLA flag before JAX starts)
 import jax  # noqa: E402
@@ -296,6 +297,20 @@ def _horizon(cfg, name, arm) -> int:
     return cfglib.scenario_spec(cfg, name).horizon(arm.dt)
 
 
+class _Job(NamedTuple):
+    """One scenario in one place (sim or twin) of the experiments: its cases, its Table 2
+    feed-forward cases (`ff`, in the same batch when `merge`), and the batches it runs."""
+    scen: str
+    table: str
+    where: str
+    nom_pl: int      # the nominal plant's index in `plants`
+    cases: list
+    ff: list
+    merge: bool
+    batches: list    # [(scenario name, cases)], one program each
+    plants: object
+
+
 def experiments(args, cfg, arm, gains: dict, out: pathlib.Path) -> dict:
     """gains: {"sim": {seed: {controller: params}}, "twin": {...}} (the gains each place runs)."""
     ev = Evaluator(arm, cfg)
@@ -333,15 +348,16 @@ def experiments(args, cfg, arm, gains: dict, out: pathlib.Path) -> dict:
                     ff = [dict(ctrl=n, tseed=s0, plant=nom_pl, noise=0, scenario=FF_SCENARIO, ff=True) for n in NAMES]
             # the feed-forward cases ride in the same batch (one compile) when the horizons match
             merge = bool(ff) and _horizon(cfg, FF_SCENARIO, arm) == _horizon(cfg, scen, arm)
-            jobs.append((scen, table, where, nom_pl, cases, ff, merge,
-                         [(scen, cases + (ff if merge else []))] + ([(FF_SCENARIO, ff)] if ff and not merge else []),
-                         plants))
+            jobs.append(_Job(scen, table, where, nom_pl, cases, ff, merge,
+                             [(scen, cases + (ff if merge else []))] + ([(FF_SCENARIO, ff)] if ff and not merge
+                                                                        else []),
+                             plants))
     # Every batch runs in a thread of its own: each is one program (a horizon and a place), and
     # their XLA compiles, most of their time, overlap (they release the GIL); the same numbers.
     t0 = time.perf_counter()
-    with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, sum(len(j[7]) for j in jobs))) as pool:
-        runs = [[pool.submit(ev.run, where, name, cs, gains[where], plants) for name, cs in batches]
-                for (_, _, where, _, _, _, _, batches, plants) in jobs]
+    with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, sum(len(j.batches) for j in jobs))) as pool:
+        runs = [[pool.submit(ev.run, j.where, name, cs, gains[j.where], j.plants) for name, cs in j.batches]
+                for j in jobs]
         for (scen, table, where, nom_pl, cases, ff, merge, _, plants), futs in zip(jobs, runs):
             keys = METRICS[scen]
             t1 = float(cfglib.scenario_spec(cfg, scen).dist_t1)
