@@ -167,16 +167,12 @@ class Evaluator:
     def _fn(self, horizon, where):
         key = (horizon, where)
         with self._lock:
-            return self._fn_locked(key)
-
-    def _fn_locked(self, key):
-        horizon, where = key
-        if key not in self._fns:
-            run = robust.make_plant_rollout(self.arm, combine(self.ctrls), horizon, sensor=self.sensor,
-                                            actuator=self.actuators[where],
-                                            record=("q", "q_ref", "q_meas", "q_law", "tau"))
-            self._fns[key] = jax.jit(jax.vmap(run))
-        return self._fns[key]
+            if key not in self._fns:
+                run = robust.make_plant_rollout(self.arm, combine(self.ctrls), horizon, sensor=self.sensor,
+                                                actuator=self.actuators[where],
+                                                record=("q", "q_ref", "q_meas", "q_law", "tau"))
+                self._fns[key] = jax.jit(jax.vmap(run))
+            return self._fns[key]
 
     def run(self, where, scenario_name, cases, gains_by_seed, plants):
         """cases: list of dicts with ctrl, tseed, plant (index into `plants`), noise, and
