@@ -135,3 +135,42 @@ def test_a_variants_first_programs_compile_ahead_unless_done(tmp_path, monkeypat
     assert reproduce.first_ahead(args, cfg, arm, None, "NET", tmp_path / "tune_net") == []
     args.resume, args.skip_tune = False, True
     assert reproduce.first_ahead(args, cfg, arm, None, "NET", tmp_path / "tune_net") == [] and len(seen) == 1
+
+
+def test_seeds_tune_in_threads_with_their_lines_labelled(tmp_path, monkeypatch, capsys):
+    """Where seed batching applies (reproduce.merges_seeds) each tuning seed's pipelines run in a
+    thread of their own, all at once, each printed line labelled with its seed; a seed that
+    fails stops the run with its own error. Elsewhere the seeds go one after the other."""
+    import sys
+    import threading
+    inside, lock, both = [], threading.Lock(), threading.Barrier(2, timeout=30)
+
+    def fake(args, cfg, arm, sharding, seed, out, actuator=None, actuator_id=""):
+        with lock:
+            inside.append((seed, threading.current_thread() is threading.main_thread()))
+        if args.concurrent:
+            both.wait()  # both seeds are tuning at once
+        print(f"tuning {out.name}\npart", end="")
+        print(" two")
+        if seed == 9:
+            reproduce.fail("seed 9 is bad")
+        return {"seed": seed}
+
+    monkeypatch.setattr(reproduce, "tune_seed", fake)
+    monkeypatch.setattr(reproduce, "MERGE_SEEDS", True)
+    args = argparse.Namespace(seed_list=[0, 1], skip_tune=False, concurrent=True)
+    assert reproduce.tune_seeds(args, {}, None, None, tmp_path) == {0: {"seed": 0}, 1: {"seed": 1}}
+    lines = capsys.readouterr().out.splitlines()
+    for s in (0, 1):
+        assert f"[seed {s}] tuning seed{s}" in lines and lines.count(f"[seed {s}] part two") == 1
+    assert sorted(inside) == [(0, False), (1, False)] and not isinstance(sys.stdout, reproduce._Labelled)
+    assert lines[-1].startswith("seed batching: seeds [0, 1] tuned in threads; 0 of 0 kernel launches")
+    args.seed_list = [0, 9]
+    with pytest.raises(SystemExit):
+        reproduce.tune_seeds(args, {}, None, None, tmp_path)
+    assert "seed 9 is bad" in capsys.readouterr().err
+    monkeypatch.setattr(reproduce, "MERGE_SEEDS", "auto")  # the CPU: one after the other, here
+    inside.clear()
+    args.seed_list, args.concurrent = [0, 1], False
+    assert reproduce.tune_seeds(args, {}, None, None, tmp_path) == {0: {"seed": 0}, 1: {"seed": 1}}
+    assert inside == [(0, True), (1, True)] and "[seed" not in capsys.readouterr().out

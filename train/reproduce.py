@@ -56,12 +56,14 @@ if __name__ == "__main__" and common.help_requested():
     build_parser().parse_args()
 
 import concurrent.futures  # noqa: E402
+import contextlib  # noqa: E402
 import copy  # noqa: E402
 import csv  # noqa: E402
 import json  # noqa: E402
 import pathlib  # noqa: E402
 import platform  # noqa: E402
 import shutil  # noqa: E402
+import sys  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
 from typing import NamedTuple  # noqa: E402
@@ -77,6 +79,7 @@ from drsmc_jax import controllers, evaluate, metrics, robust, tune  # noqa: E402
 from drsmc_jax.controllers.base import combine  # noqa: E402
 from drsmc_jax.gains import load_gains  # noqa: E402
 from drsmc_jax.loop import stack_scenarios  # noqa: E402
+from drsmc_jax.tune import merge  # noqa: E402
 from drsmc_jax.twin import twin_actuator, twin_arm  # noqa: E402
 from train import pipeline, report, train_actuator, transfer, tuning_cli  # noqa: E402
 from train.common import fail  # noqa: E402
@@ -125,6 +128,74 @@ def tune_seed(args, cfg, arm, sharding, seed: int, out: pathlib.Path, actuator=N
         r = pipeline.run_one(a, cfg_s, arm, settings, sharding, name, actuator, actuator_id, then=nxt)
         if r.get("stopped"):
             fail(f"tuning {name} (seed {seed}) stopped early; rerun with --resume")
+    return paths
+
+
+# Seed batching (drsmc_jax/tune/merge.py): the tuning seeds' pipelines run in threads at once and
+# their searches share the kernel's launches, twice the rollouts a launch. "auto": where the
+# pipelines compile ahead (tune.compiles_ahead(): a GPU, where a launch of 1600 rollouts is bound
+# by latency); on the CPU a launch costs by its rollouts, so the seeds run one after the other.
+MERGE_SEEDS = "auto"
+
+
+def merges_seeds(args) -> bool:
+    on = tune.compiles_ahead() if MERGE_SEEDS == "auto" else bool(MERGE_SEEDS)
+    return on and len(args.seed_list) > 1 and not args.skip_tune
+
+
+class _Labelled:
+    """sys.stdout while seeds tune in threads: each seed thread's lines start with its label."""
+
+    def __init__(self, stream):
+        self.stream, self.labels, self.partial = stream, {}, {}
+        self._lock = threading.Lock()
+
+    def write(self, text):
+        me = threading.get_ident()
+        label = self.labels.get(me)
+        if label is None:
+            return self.stream.write(text)
+        with self._lock:
+            *lines, rest = (self.partial.pop(me, "") + text).split("\n")
+            for ln in lines:
+                self.stream.write(f"[{label}] {ln}\n")
+            if rest:
+                self.partial[me] = rest
+        return len(text)
+
+    def flush(self):
+        self.stream.flush()
+
+    def __getattr__(self, name):
+        return getattr(self.stream, name)
+
+
+def tune_seeds(args, cfg, arm, sharding, folder: pathlib.Path, actuator=None, actuator_id: str = "") -> dict:
+    """{seed: tune_seed's paths} for every tuning seed: in threads whose searches share launches
+    where merges_seeds(args) (the caller holds tune.merging), else one after the other."""
+    if not merges_seeds(args):
+        return {s: tune_seed(args, cfg, arm, sharding, s, folder / f"seed{s}", actuator, actuator_id)
+                for s in args.seed_list}
+    out = sys.stdout if isinstance(sys.stdout, _Labelled) else _Labelled(sys.stdout)
+
+    def one(s):
+        out.labels[threading.get_ident()] = f"seed {s}"
+        try:
+            return tune_seed(args, cfg, arm, sharding, s, folder / f"seed{s}", actuator, actuator_id)
+        finally:
+            out.labels.pop(threading.get_ident(), None)
+
+    saved, sys.stdout = sys.stdout, out
+    n0 = merge.totals()
+    try:
+        with concurrent.futures.ThreadPoolExecutor(max_workers=len(args.seed_list)) as pool:
+            futures = {s: pool.submit(one, s) for s in args.seed_list}
+            paths = {s: f.result() for s, f in futures.items()}  # a seed's failure is raised here
+    finally:
+        sys.stdout = saved
+    n = {k: v - n0[k] for k, v in merge.totals().items()}
+    print(f"seed batching: seeds {args.seed_list} tuned in threads; {n['shared']} of {n['launches']} kernel "
+          f"launches carried more than one call ({n['calls']} calls)")
     return paths
 
 
@@ -515,7 +586,8 @@ def main(argv=None):
     net = None
     actuators = {"ideal": (None, "")}
     gains, gain_paths = {}, {}
-    with tune.shared_scorers():  # every seed's stages trace their programs once
+    merged = tune.merging(len(args.seed_list)) if merges_seeds(args) else contextlib.nullcontext()
+    with tune.shared_scorers(), merged:  # every seed's stages trace their programs once
         # (with nothing to overlap, the first pipeline would compile the same programs beside them)
         ahead = [] if args.skip_actuator else first_ahead(args, cfg, arm, sharding, None, out / "tune")
         if not args.skip_actuator:  # first: the robot's gains are tuned through it
@@ -529,12 +601,9 @@ def main(argv=None):
         for label, tname, gname in variants:
             act, act_id = actuators[label]
             gains[label], gain_paths[label] = {}, {}
+            tuned = {} if args.skip_tune else tune_seeds(args, cfg, arm, sharding, out / tname, act, act_id)
             for s in args.seed_list:
-                tdir = out / tname / f"seed{s}"
-                if args.skip_tune:  # checked above
-                    paths = gain_files(tdir)
-                else:
-                    paths = tune_seed(args, cfg, arm, sharding, s, tdir, act, act_id)
+                paths = gain_files(out / tname / f"seed{s}") if args.skip_tune else tuned[s]  # checked above
                 gains[label][s] = load_all(arm, paths)
                 gdir = out / gname / f"seed{s}"
                 gdir.mkdir(parents=True, exist_ok=True)

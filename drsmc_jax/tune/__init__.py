@@ -12,6 +12,7 @@ checkpoint and resume, gradient refinement, and the closed-loop guard.
 from drsmc_jax.tune.api import (HAS_ESO, NOT_RESULT, TuneResult, checkpoint_path, closed_loop_evaluate,  # noqa: F401
                                 compile_ahead, compiles_ahead,
                                 joint_bounds, named_checks, pipeline, run_provenance, tune, tune_stage)
+from drsmc_jax.tune.merge import merging  # noqa: F401
 from drsmc_jax.tune.gradient import log_loss_grad, refine  # noqa: F401
 from drsmc_jax.tune.search import INIT_KEY, GAResult, flatten, population_sharding, run_search  # noqa: F401
 from drsmc_jax.tune.selection import GuardResult, guard, log_score, select  # noqa: F401

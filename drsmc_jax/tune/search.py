@@ -19,7 +19,7 @@ from drsmc_jax import ga, optim
 from drsmc_jax.io_util import clear_stale_temps, save_npz_atomic
 from drsmc_jax.tune.settings import TuneSettings
 from drsmc_jax.tune.space import stage_params
-from drsmc_jax.tune import stages
+from drsmc_jax.tune import merge, stages
 from drsmc_jax.tune.stages import Stage
 
 INIT_KEY = 2 ** 31 - 1  # fold_in index of the initial population (generations use 0..G-1)
@@ -158,38 +158,39 @@ def run_search(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt:
     t_eval, n_eval = 0.0, 0
     t0 = time.perf_counter()
     g = start
-    for g in range(start, c.generations):
-        k_sc, k_ga = _gen_keys(base_key, g)
-        te = time.perf_counter()
-        fit = stage.fitness(genes, k_sc) if ahead is None else ahead.fitness(genes, g)
-        g_best, best = jax.device_get(_best_of(genes, fit))  # one program and one copy a generation
-        if g > start:  # the first call compiles
-            t_eval += time.perf_counter() - te
-            n_eval += c.population * settings.n_scenarios
-        history.append(best)
-        hall.append(g_best)
-        if g + 1 < c.generations:
-            state = opt.tell(k_ga, state, fit, g)
-            genes = state["genes"]
-            if sharding is not None:
-                genes = jax.device_put(genes, sharding)
-        if bar is not None:
-            # The training draw changes every generation, so its best jumps; the bar shows the
-            # generation's best set on the fixed validation scenarios and the running best there.
-            jv = np.asarray(stage.evaluate(stage_params(stage, jnp.asarray(hall[-1])[None])))[0]
-            val_best = jv if val_best is None else np.minimum(val_best, jv)
-            bar.set_postfix_str(f"validation {stage.name} J: this gen {_mean_or_inf(jv):.4g}, "
-                                f"best so far {_mean_or_inf(val_best):.4g} (per joint "
-                                f"{np.array2string(val_best, precision=3)})")
-            bar.update(1)
-        done = g + 1
-        if ckpt is not None and (done % settings.checkpoint_every == 0 or done == c.generations):
-            save_npz_atomic(ckpt, **{k: np.asarray(v) for k, v in optim.leaves(state).items()},
-                            genes=np.asarray(genes), generation=done, history=np.asarray(history),
-                            hall=np.asarray(hall), fingerprint=fp, last_fitness=np.asarray(fit),
-                            identity=json.dumps(ident, sort_keys=True))
-        if stop_after is not None and done >= stop_after:
-            break
+    with merge.searching():  # seed batching (merge.merging): a run in another thread may share launches
+        for g in range(start, c.generations):
+            k_sc, k_ga = _gen_keys(base_key, g)
+            te = time.perf_counter()
+            fit = stage.fitness(genes, k_sc) if ahead is None else ahead.fitness(genes, g)
+            g_best, best = jax.device_get(_best_of(genes, fit))  # one program and one copy a generation
+            if g > start:  # the first call compiles
+                t_eval += time.perf_counter() - te
+                n_eval += c.population * settings.n_scenarios
+            history.append(best)
+            hall.append(g_best)
+            if g + 1 < c.generations:
+                state = opt.tell(k_ga, state, fit, g)
+                genes = state["genes"]
+                if sharding is not None:
+                    genes = jax.device_put(genes, sharding)
+            if bar is not None:
+                # The training draw changes every generation, so its best jumps; the bar shows the
+                # generation's best set on the fixed validation scenarios and the running best there.
+                jv = np.asarray(stage.evaluate(stage_params(stage, jnp.asarray(hall[-1])[None])))[0]
+                val_best = jv if val_best is None else np.minimum(val_best, jv)
+                bar.set_postfix_str(f"validation {stage.name} J: this gen {_mean_or_inf(jv):.4g}, "
+                                    f"best so far {_mean_or_inf(val_best):.4g} (per joint "
+                                    f"{np.array2string(val_best, precision=3)})")
+                bar.update(1)
+            done = g + 1
+            if ckpt is not None and (done % settings.checkpoint_every == 0 or done == c.generations):
+                save_npz_atomic(ckpt, **{k: np.asarray(v) for k, v in optim.leaves(state).items()},
+                                genes=np.asarray(genes), generation=done, history=np.asarray(history),
+                                hall=np.asarray(hall), fingerprint=fp, last_fitness=np.asarray(fit),
+                                identity=json.dumps(ident, sort_keys=True))
+            if stop_after is not None and done >= stop_after:
+                break
     if bar is not None:
         bar.close()
     if fit is None:  # resumed a finished run

@@ -27,6 +27,7 @@ from drsmc_jax.controllers import base as cbase
 from drsmc_jax.linalg import spd_solve
 from drsmc_jax.loop import make_rollout
 from drsmc_jax.nominal import make_nominal
+from drsmc_jax.tune import merge
 from drsmc_jax.tune.settings import HAS_ESO, TuneSettings, sample_scenarios
 from drsmc_jax.tune.space import _feasible, assemble, space_for
 
@@ -250,7 +251,9 @@ def _paired_programs(paired, feasible, settings, sharding) -> dict:
         ok = feasible(params)
         return J if ok is None else jnp.where(ok, J, jnp.inf)
 
-    return {"run": distribute(chunked(paired, max(settings.eval_chunk, 0) * S, paired=True), sharding, paired=True),
+    # merge.Merged: inside merge.merging() (seed batching) the searches of runs in threads share launches
+    run = merge.Merged(distribute(chunked(paired, max(settings.eval_chunk, 0) * S, paired=True), sharding, paired=True))
+    return {"run": run,
             "cross": jax.jit(fused.cross), "train_score": train_score}
 
 

@@ -1,0 +1,96 @@
+"""Seed batching (drsmc_jax/tune/merge.py): two tuning seeds searching in threads share the
+kernel path's launches and make the same choices, bit for bit, as each seed alone."""
+import dataclasses
+import threading
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from drsmc_jax import config as cfglib
+from drsmc_jax import tune
+from drsmc_jax.plant import resolve_backend
+from drsmc_jax.tune import merge, stages
+from tests.test_tuning import TINY
+
+
+@pytest.fixture(scope="module")
+def flat(arm):
+    """The fused arm, a tiny law-stage budget on the fused loop, and the kernel path's paired
+    programs (stages.FLAT_EVAL) that seed batching merges."""
+    cfg = cfglib.load_config(overrides=TINY + ["tune.horizon_s=0.2", "tune.generations=5"])
+    a = resolve_backend(arm, "fused")
+    base = dataclasses.replace(tune.settings_from_config(cfg), loop="fused")
+    return cfg, a, [dataclasses.replace(base, seed=s) for s in (0, 1)]
+
+
+def _search(cfg, a, s):
+    st = tune.law_stage(a, cfg, "smc", s)
+    return st, tune.run_search(st, s, nj=a.nj, progress=False)
+
+
+def test_two_seeds_in_threads_share_launches_and_choose_as_alone(flat, monkeypatch):
+    cfg, a, seeds = flat
+    monkeypatch.setattr(stages, "FLAT_EVAL", True)
+    monkeypatch.setattr(merge, "WAIT_S", 30.0)  # a slow CI host must not split the pairs
+    with tune.shared_scorers():
+        plain = [_search(cfg, a, s)[1] for s in seeds]  # no merging: each launch its own batch
+        with tune.merging(2):
+            alone = [_search(cfg, a, s) for s in seeds]  # one after the other: every launch padded
+            # the law stages of both seeds share one program
+            progs = [v[1] for v in stages._SHARED["items"].values() if isinstance(v[1], dict) and "run" in v[1]]
+            assert len(progs) == 1
+            m = progs[0]["run"]
+            before = (m.launches, m.shared)
+            out, errors = {}, []
+            built = [tune.law_stage(a, cfg, "smc", s) for s in seeds]
+            start = threading.Barrier(2)
+
+            def go(i):
+                try:
+                    start.wait()
+                    out[i] = tune.run_search(built[i], seeds[i], nj=a.nj, progress=False)
+                except BaseException as exc:  # pragma: no cover - reported below
+                    errors.append(exc)
+
+            threads = [threading.Thread(target=go, args=(i,)) for i in range(2)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+            assert not errors, errors
+            res = out
+    launches, shared = m.launches - before[0], m.shared - before[1]
+    G = seeds[0].ga.generations
+    assert shared >= G - 2 and launches == 2 * G - shared, (launches, shared)  # in lockstep
+    for i in range(2):
+        for name in ("genes", "fitness", "history", "hall"):
+            np.testing.assert_array_equal(getattr(res[i], name), getattr(alone[i][1], name), err_msg=name)
+        np.testing.assert_array_equal(res[i].genes, plain[i].genes)
+        np.testing.assert_allclose(res[i].fitness, plain[i].fitness, rtol=1e-12)
+    assert not np.array_equal(res[0].genes, res[1].genes)  # two seeds, two searches
+
+
+def test_merged_call_outside_a_search_pads_and_splits():
+    calls = []
+
+    def fn(x, y):
+        calls.append(x.shape[0])
+        return {"s": x + y["a"], "p": x * 2.0}
+
+    m = merge.Merged(jax.jit(fn))
+    x, y = jnp.arange(3.0), {"a": jnp.ones(3)}
+    want = fn(x, y)
+    with merge.merging(3):
+        got = m(x, y)
+        with pytest.raises(RuntimeError, match="nest"):
+            with merge.merging(2):
+                pass
+    assert calls[-1] == 9 and m.launches == 1 and m.shared == 0  # padded to the width
+    for k in want:
+        np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(want[k]))
+    assert m(x, y)["s"].shape == (3,) and calls[-1] == 3  # outside merging(): the plain call
+    with pytest.raises(ValueError, match="at least 1"):
+        with merge.merging(0):
+            pass
