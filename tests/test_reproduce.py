@@ -174,3 +174,35 @@ def test_seeds_tune_in_threads_with_their_lines_labelled(tmp_path, monkeypatch, 
     args.seed_list, args.concurrent = [0, 1], False
     assert reproduce.tune_seeds(args, {}, None, None, tmp_path) == {0: {"seed": 0}, 1: {"seed": 1}}
     assert inside == [(0, True), (1, True)] and "[seed" not in capsys.readouterr().out
+
+
+def test_experiments_ahead_runs_every_batch_the_experiments_run(monkeypatch, cfg, arm):
+    """warm_experiments runs each of experiments()'s batches once (same place, scenario and
+    cases) on the gains it is given, through the Evaluator experiments() then reuses."""
+    import threading
+
+    class Stop(Exception):
+        pass
+
+    calls = {"warm": [], "exp": []}
+    lock = threading.Lock()
+
+    class Ev:
+        phase = "warm"
+
+        def run(self, where, name, cases, gains, plants):
+            with lock:
+                calls[self.phase].append((where, name, len(cases), tuple(sorted(gains))))
+            if self.phase == "exp":
+                raise Stop
+
+    args = argparse.Namespace(seed_list=[0, 1], noise_seeds=2, mass_list=[0.9, 1.0], fric_list=[1.0])
+    gains = {"sim": {0: "g0", 1: "g1"}, "twin": {0: "t0", 1: "t1"}}
+    ev = Ev()
+    reproduce.warm_experiments(args, cfg, arm, ev, gains).join(timeout=60)
+    ev.phase = "exp"
+    with pytest.raises(Stop):
+        reproduce.experiments(args, cfg, arm, gains, None, ev)
+    assert sorted(calls["warm"]) == sorted(calls["exp"]) and len(calls["warm"]) >= 4
+    assert {(w, n) for w, n, *_ in calls["warm"]} >= {("sim", "square"), ("twin", "square"), ("sim", "disturbance"),
+                                                         ("twin", "disturbance")}

@@ -79,7 +79,7 @@ from drsmc_jax import controllers, evaluate, metrics, robust, tune  # noqa: E402
 from drsmc_jax.controllers.base import combine  # noqa: E402
 from drsmc_jax.gains import load_gains  # noqa: E402
 from drsmc_jax.loop import stack_scenarios  # noqa: E402
-from drsmc_jax.tune import merge  # noqa: E402
+from drsmc_jax.tune import merge as seed_merge  # noqa: E402
 from drsmc_jax.twin import twin_actuator, twin_arm  # noqa: E402
 from train import pipeline, report, train_actuator, transfer, tuning_cli  # noqa: E402
 from train.common import fail  # noqa: E402
@@ -186,14 +186,14 @@ def tune_seeds(args, cfg, arm, sharding, folder: pathlib.Path, actuator=None, ac
             out.labels.pop(threading.get_ident(), None)
 
     saved, sys.stdout = sys.stdout, out
-    n0 = merge.totals()
+    n0 = seed_merge.totals()
     try:
         with concurrent.futures.ThreadPoolExecutor(max_workers=len(args.seed_list)) as pool:
             futures = {s: pool.submit(one, s) for s in args.seed_list}
             paths = {s: f.result() for s, f in futures.items()}  # a seed's failure is raised here
     finally:
         sys.stdout = saved
-    n = {k: v - n0[k] for k, v in merge.totals().items()}
+    n = {k: v - n0[k] for k, v in seed_merge.totals().items()}
     print(f"seed batching: seeds {args.seed_list} tuned in threads; {n['shared']} of {n['launches']} kernel "
           f"launches carried more than one call ({n['calls']} calls)")
     return paths
@@ -378,9 +378,8 @@ class _Job(NamedTuple):
     plants: object
 
 
-def experiments(args, cfg, arm, gains: dict, out: pathlib.Path) -> dict:
-    """gains: {"sim": {seed: {controller: params}}, "twin": {...}} (the gains each place runs)."""
-    ev = Evaluator(arm, cfg)
+def _experiment_jobs(args, cfg, arm):
+    """(jobs, plant labels, the nominal plant's index, has_ff) of every experiment batch."""
     base = robust.plant_params(arm)
     # the nominal plant is always in the grid: the tables use it
     masses = sorted(set(args.mass_list) | {1.0})
@@ -390,11 +389,6 @@ def experiments(args, cfg, arm, gains: dict, out: pathlib.Path) -> dict:
     twin_pl = robust.stack([robust.plant_params(twin_arm(arm))])
     s0 = args.seed_list[0]
     has_ff = FF_SCENARIO in cfg["scenario"]
-    blocks = ("table1", "table2") + (("table2_ff",) if has_ff else ()) + ("fig14", "tuning_seeds", "robust")
-    # every measured block is keyed by error convention first (see the module docstring)
-    res = {"conventions": dict(evaluate.CONVENTION_TITLES)} | {b: {c: {} for c in CONVENTIONS} for b in blocks}
-    robust_rows = []
-    tag = {"square": {"sim": "fig6_7", "twin": "fig10_11"}, "disturbance": {"sim": "fig8", "twin": "fig12_13"}}
     jobs = []
     for scen, table in (("square", "table1"), ("disturbance", "table2")):
         for where, plants in (("sim", grid), ("twin", twin_pl)):
@@ -419,6 +413,45 @@ def experiments(args, cfg, arm, gains: dict, out: pathlib.Path) -> dict:
                              [(scen, cases + (ff if merge else []))] + ([(FF_SCENARIO, ff)] if ff and not merge
                                                                         else []),
                              plants))
+    return jobs, plant_labels, nominal, has_ff
+
+
+# Where pipelines compile ahead (a GPU), the experiments' batches run once on the default gains in
+# threads while the network's tunes run (warm_experiments), so their compiles are done when the
+# tuned gains arrive; on the GPU host the experiments were compile-bound (165 s, 2026-12-22).
+EXPERIMENTS_AHEAD = True
+
+
+def warm_experiments(args, cfg, arm, ev: "Evaluator", gains: dict) -> threading.Thread:
+    """A thread that runs every experiment batch once on `gains` (as experiments() takes them),
+    so `ev` has their programs compiled; best effort: a failure is left to experiments()."""
+    jobs = _experiment_jobs(args, cfg, arm)[0]
+
+    def run():
+        try:
+            with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, sum(len(j.batches) for j in jobs))) as pool:
+                for f in [pool.submit(ev.run, j.where, name, cs, gains[j.where], j.plants)
+                          for j in jobs for name, cs in j.batches]:
+                    f.result()
+        except Exception:  # noqa: BLE001 - experiments() runs them again and reports
+            pass
+
+    t = threading.Thread(target=run, daemon=True, name="experiments-ahead")
+    t.start()
+    return t
+
+
+def experiments(args, cfg, arm, gains: dict, out: pathlib.Path, ev: "Evaluator | None" = None) -> dict:
+    """gains: {"sim": {seed: {controller: params}}, "twin": {...}} (the gains each place runs).
+    `ev`: an Evaluator whose programs may be compiled already (warm_experiments)."""
+    ev = Evaluator(arm, cfg) if ev is None else ev
+    jobs, plant_labels, nominal, has_ff = _experiment_jobs(args, cfg, arm)
+    s0 = args.seed_list[0]
+    blocks = ("table1", "table2") + (("table2_ff",) if has_ff else ()) + ("fig14", "tuning_seeds", "robust")
+    # every measured block is keyed by error convention first (see the module docstring)
+    res = {"conventions": dict(evaluate.CONVENTION_TITLES)} | {b: {c: {} for c in CONVENTIONS} for b in blocks}
+    robust_rows = []
+    tag = {"square": {"sim": "fig6_7", "twin": "fig10_11"}, "disturbance": {"sim": "fig8", "twin": "fig12_13"}}
     # Every batch runs in a thread of its own: each is one program (a horizon and a place), and
     # their XLA compiles, most of their time, overlap (they release the GIL); the same numbers.
     t0 = time.perf_counter()
@@ -598,7 +631,12 @@ def main(argv=None):
         t0 = time.perf_counter()
         if net is not None:
             ahead += first_ahead(args, cfg, arm, sharding, actuators["network"][0], out / "tune_net")
+        ev = Evaluator(arm, cfg)
         for label, tname, gname in variants:
+            if label == variants[-1][0] and EXPERIMENTS_AHEAD and tune.compiles_ahead() and not args.skip_tune:
+                start = {n: cfglib.default_gains(cfg, controllers.make(n, arm), arm.nj, arm) for n in NAMES}
+                both = {s: start for s in args.seed_list}
+                ahead.append(warm_experiments(args, cfg, arm, ev, {"sim": both, "twin": both}))
             act, act_id = actuators[label]
             gains[label], gain_paths[label] = {}, {}
             tuned = {} if args.skip_tune else tune_seeds(args, cfg, arm, sharding, out / tname, act, act_id)
@@ -615,7 +653,7 @@ def main(argv=None):
     timings["tuning_s"] = time.perf_counter() - t0
     twin_label = "network" if net is not None else "ideal"
     t0 = time.perf_counter()
-    res = experiments(args, cfg, arm, {"sim": gains["ideal"], "twin": gains[twin_label]}, out)
+    res = experiments(args, cfg, arm, {"sim": gains["ideal"], "twin": gains[twin_label]}, out, ev)
     timings["evaluation_s"] = time.perf_counter() - t0
     robust_rows = res.pop("_robust_rows")
     if net is not None:
