@@ -133,6 +133,11 @@ def test_a_variants_first_programs_compile_ahead_unless_done(tmp_path, monkeypat
     done.write_text("{}")
     args.resume = True  # its pipeline finished before: nothing to compile ahead
     assert reproduce.first_ahead(args, cfg, arm, None, "NET", tmp_path / "tune_net") == []
+    # the network variant's: every controller but those done
+    assert reproduce.first_ahead(args, cfg, arm, None, "NET", tmp_path / "tune_net", names=reproduce.NAMES) == \
+        ["thread T"] * (len(reproduce.NAMES) - 1)
+    assert [c for c, *_ in seen[1:]] == list(reproduce.NAMES[1:])
+    seen[1:] = []
     args.resume, args.skip_tune = False, True
     assert reproduce.first_ahead(args, cfg, arm, None, "NET", tmp_path / "tune_net") == [] and len(seen) == 1
 
@@ -145,9 +150,9 @@ def test_seeds_tune_in_threads_with_their_lines_labelled(tmp_path, monkeypatch, 
     import threading
     inside, lock, both = [], threading.Lock(), threading.Barrier(2, timeout=30)
 
-    def fake(args, cfg, arm, sharding, seed, out, actuator=None, actuator_id=""):
+    def fake(args, cfg, arm, sharding, seed, out, actuator=None, actuator_id="", ahead=True):
         with lock:
-            inside.append((seed, threading.current_thread() is threading.main_thread()))
+            inside.append((seed, threading.current_thread() is threading.main_thread(), ahead))
         if args.concurrent:
             both.wait()  # both seeds are tuning at once
         print(f"tuning {out.name}\npart", end="")
@@ -163,7 +168,8 @@ def test_seeds_tune_in_threads_with_their_lines_labelled(tmp_path, monkeypatch, 
     lines = capsys.readouterr().out.splitlines()
     for s in (0, 1):
         assert f"[seed {s}] tuning seed{s}" in lines and lines.count(f"[seed {s}] part two") == 1
-    assert sorted(inside) == [(0, False), (1, False)] and not isinstance(sys.stdout, reproduce._Labelled)
+    # only the first seed's pipelines compile ahead: the programs are shared
+    assert sorted(inside) == [(0, False, True), (1, False, False)] and not isinstance(sys.stdout, reproduce._Labelled)
     assert lines[-1].startswith("seed batching: seeds [0, 1] tuned in threads; 0 of 0 kernel launches")
     args.seed_list = [0, 9]
     with pytest.raises(SystemExit):
@@ -173,7 +179,7 @@ def test_seeds_tune_in_threads_with_their_lines_labelled(tmp_path, monkeypatch, 
     inside.clear()
     args.seed_list, args.concurrent = [0, 1], False
     assert reproduce.tune_seeds(args, {}, None, None, tmp_path) == {0: {"seed": 0}, 1: {"seed": 1}}
-    assert inside == [(0, True), (1, True)] and "[seed" not in capsys.readouterr().out
+    assert inside == [(0, True, True), (1, True, True)] and "[seed" not in capsys.readouterr().out
 
 
 def test_experiments_ahead_runs_every_batch_the_experiments_run(monkeypatch, cfg, arm):

@@ -25,9 +25,17 @@ if [ -f .repro/reproduce_paper.tgz ]; then
   tar -xzf .repro/reproduce_paper.tgz -C "$RP" && RESUME=--resume
   echo "=== resuming from the carried run ($(find "$RP" -type f | wc -l) files)"
 fi
+# Every line is time-stamped (seconds since the run began); REPRO_COMPILES=1 also logs each XLA
+# compile with its duration (JAX_LOG_COMPILES).
+stamp() { python3 -u -c "
+import sys, time
+t0 = time.time()
+for line in sys.stdin:
+    print(f'{time.time() - t0:7.1f} {line}', end='', flush=True)"; }
+[ "${REPRO_COMPILES:-0}" = 1 ] && export JAX_LOG_COMPILES=1
 echo "=== [t=${SECONDS}s] train.reproduce ${REPRO_ARGS:---paper} $RESUME"
 timeout ${REPRO_LIMIT:-540} python3 -m train.reproduce ${REPRO_ARGS:---paper} --out "$RP" --no-progress $RESUME 2>&1 \
-  | tee -a "$RP/reproduce_device.log"
+  | stamp | tee -a "$RP/reproduce_device.log"
 echo "=== [t=${SECONDS}s] rc ${PIPESTATUS[0]} (124: stopped at REPRO_LIMIT; carry the archive back to resume)" \
   | tee -a "$RP/reproduce_device.log"
 cp "$RP/reproduce_device.log" "$OUT/reproduce_device.log"

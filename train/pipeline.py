@@ -33,10 +33,11 @@ from train.common import fail  # noqa: E402
 
 
 def run_one(args, cfg, arm, settings, sharding, controller: str, actuator=None, actuator_id: str = "",
-            then: str | None = None) -> dict:
+            then: str | None = None, ahead: bool = True) -> dict:
     """tune.pipeline for one controller (`actuator` in the loop, default ideal); each stage's
     gains are written as it ends (<c>_eso.json, <c>_law.json, then <c>.json, the fine-tuned
-    result). `then`: the controller tuned next, whose programs compile ahead meanwhile."""
+    result). `then`: the controller tuned next, whose programs compile ahead meanwhile
+    (`ahead=False`: nothing compiles ahead, tune.pipeline)."""
     print(f"=== {controller} ===")
     labels = {f"{controller}_eso": "J"}
     results = {}
@@ -53,7 +54,8 @@ def run_one(args, cfg, arm, settings, sharding, controller: str, actuator=None, 
     try:
         tune.pipeline(arm, cfg, controller, settings, sharding=sharding, actuator=actuator, actuator_id=actuator_id,
                       checkpoint_dir=pathlib.Path(args.out),
-                      resume=args.resume, progress=not args.no_progress, on_stage=write, then=then)
+                      resume=args.resume, progress=not args.no_progress, on_stage=write, then=then,
+                      ahead=ahead)
     except (FileNotFoundError, ValueError) as exc:
         fail(str(exc))
     return results.get(controller) or list(results.values())[-1]

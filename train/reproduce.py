@@ -113,10 +113,12 @@ def gain_files(folder: pathlib.Path) -> dict:
     return {n: folder / f"{n}.json" for n in NAMES}
 
 
-def tune_seed(args, cfg, arm, sharding, seed: int, out: pathlib.Path, actuator=None, actuator_id: str = "") -> dict:
+def tune_seed(args, cfg, arm, sharding, seed: int, out: pathlib.Path, actuator=None, actuator_id: str = "",
+              ahead: bool = True) -> dict:
     """The four pipelines for one tuning seed (`actuator` in the loop, default ideal); a
     controller whose final gains exist is kept when resuming, an interrupted stage
-    continues from its checkpoint."""
+    continues from its checkpoint. `ahead=False`: no program compiles ahead (a seed tuned
+    beside the first, whose pipelines compile the same programs)."""
     cfg_s = copy.deepcopy(cfg)
     cfg_s["tune"]["seed"] = seed
     settings = tune.settings_from_config(cfg_s)
@@ -125,7 +127,8 @@ def tune_seed(args, cfg, arm, sharding, seed: int, out: pathlib.Path, actuator=N
     paths = gain_files(out)
     todo = [n for n in NAMES if not (args.resume and paths[n].is_file())]
     for name, nxt in zip(todo, todo[1:] + [None]):  # the next one's programs compile meanwhile
-        r = pipeline.run_one(a, cfg_s, arm, settings, sharding, name, actuator, actuator_id, then=nxt)
+        r = pipeline.run_one(a, cfg_s, arm, settings, sharding, name, actuator, actuator_id,
+                             then=nxt if ahead else None, ahead=ahead)
         if r.get("stopped"):
             fail(f"tuning {name} (seed {seed}) stopped early; rerun with --resume")
     return paths
@@ -180,8 +183,9 @@ def tune_seeds(args, cfg, arm, sharding, folder: pathlib.Path, actuator=None, ac
 
     def one(s):
         out.labels[threading.get_ident()] = f"seed {s}"
-        try:
-            return tune_seed(args, cfg, arm, sharding, s, folder / f"seed{s}", actuator, actuator_id)
+        try:  # the seeds share their programs: the first seed's pipelines compile them ahead
+            return tune_seed(args, cfg, arm, sharding, s, folder / f"seed{s}", actuator, actuator_id,
+                             ahead=s == args.seed_list[0])
         finally:
             out.labels.pop(threading.get_ident(), None)
 
@@ -199,23 +203,35 @@ def tune_seeds(args, cfg, arm, sharding, folder: pathlib.Path, actuator=None, ac
     return paths
 
 
-def first_ahead(args, cfg, arm, sharding, actuator, folder: pathlib.Path) -> list:
-    """Threads that compile a variant's first programs (the first controller's law stage with
-    `actuator`, its guard and named checks, for the first seed; its pipeline's results go to
-    `folder`/seed<s>) while something else runs, as each pipeline compiles the next
-    controller's: the ideal variant's while the twin's log and network are made, the network's
-    while the ideal tunes run. The first stage of each compiled them on the way (one H100: the
-    network's first law stage took 82 s against 45 s for the next seed's, the ideal one 23 s
-    against 7). None where that pipeline is already done (a resumed run) or nothing is tuned."""
+def first_ahead(args, cfg, arm, sharding, actuator, folder: pathlib.Path, names=None) -> list:
+    """Threads that compile a variant's first programs (the law stage with `actuator`, its
+    guard and named checks, for the first seed, of NAMES[0] or of each of `names`; its
+    pipelines' results go to `folder`/seed<s>) while something else runs, as each pipeline
+    compiles the next controller's: the ideal variant's while the twin's log and network are
+    made, the network's while the ideal tunes run. The first stage of each compiled them on the
+    way (one H100: the network's first law stage took 82 s against 45 s for the next seed's, the
+    ideal one 23 s against 7). None for a pipeline already done (a resumed run) or where nothing
+    is tuned."""
     from drsmc_jax.tune import api
     s0 = args.seed_list[0]
-    if args.skip_tune or not api.PRECOMPILE or (args.resume and gain_files(folder / f"seed{s0}")[NAMES[0]].is_file()):
+    if args.skip_tune or not api.PRECOMPILE:
         return []
+    done = gain_files(folder / f"seed{s0}")
+    todo = [n for n in (names or NAMES[:1]) if not (args.resume and done[n].is_file())]
     cfg_s = copy.deepcopy(cfg)
     cfg_s["tune"]["seed"] = s0
-    base = cfglib.default_gains(cfg_s, controllers.make(NAMES[0], arm), arm.nj, arm)
-    return api.compile_ahead(api.ahead_tasks(arm, cfg_s, NAMES[0], tune.settings_from_config(cfg_s), base,
-                                             sharding=sharding, actuator=actuator))
+    settings = tune.settings_from_config(cfg_s)
+    tasks = []
+    for n in todo:
+        base = cfglib.default_gains(cfg_s, controllers.make(n, arm), arm.nj, arm)
+        tasks += api.ahead_tasks(arm, cfg_s, n, settings, base, sharding=sharding, actuator=actuator)
+    return api.compile_ahead(tasks)
+
+
+# The network variant's first programs compile ahead for every controller, not only the first,
+# while the ideal tunes run: its kernels take Triton 50-120 s each on the GPU host (2026-12-22),
+# longer than the pipeline before each, which then waited for them (`pipeline(then=)`).
+NETWORK_AHEAD_ALL = True
 
 
 def load_all(arm, paths: dict) -> dict:
@@ -630,7 +646,8 @@ def main(argv=None):
             actuators["network"] = tuning_cli.load_actuator(net, arm)
         t0 = time.perf_counter()
         if net is not None:
-            ahead += first_ahead(args, cfg, arm, sharding, actuators["network"][0], out / "tune_net")
+            ahead += first_ahead(args, cfg, arm, sharding, actuators["network"][0], out / "tune_net",
+                                 names=NAMES if NETWORK_AHEAD_ALL and tune.compiles_ahead() else None)
         ev = Evaluator(arm, cfg)
         for label, tname, gname in variants:
             if label == variants[-1][0] and EXPERIMENTS_AHEAD and tune.compiles_ahead() and not args.skip_tune:

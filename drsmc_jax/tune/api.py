@@ -323,7 +323,8 @@ def _plan(arm, cfg: dict, controller: str, settings: TuneSettings, sharding, act
 
 def pipeline(arm, cfg: dict, controller: str, settings: TuneSettings, *, start=None, sharding=None,
              actuator=None, actuator_id: str = "", checkpoint_dir: pathlib.Path | None = None, resume: bool = False,
-             progress: bool = True, on_stage: Callable | None = None, then: str | None = None) -> dict:
+             progress: bool = True, on_stage: Callable | None = None, then: str | None = None,
+             ahead: bool = True) -> dict:
     """Sec. 3.1 for one controller: the ESO under J (laws with one), the law under J_e with
     that ESO, then a joint fine-tune of both under J_e (generations // 3, at least 2).
     `actuator` (e.g. the learned actuation network) is in the loop of the law and fine-tune
@@ -334,26 +335,28 @@ def pipeline(arm, cfg: dict, controller: str, settings: TuneSettings, *, start=N
     starts). With `resume`, the stages that have a checkpoint in `checkpoint_dir` continue
     from it and the others start. `then`: the controller whose pipeline runs next (as in
     `--controller all`), whose programs compile ahead beside this one's (ahead_tasks).
+    `ahead=False`: none of this pipeline's programs compile ahead (another run in this process
+    compiles the same ones: train.reproduce's other seeds).
     Returns {tag: TuneResult}; tags "<c>_eso", "<c>_law", "<c>"."""
     with shared_scorers():  # the stages and the runs ahead share their scoring programs' traces
         return _pipeline(arm, cfg, controller, settings, start=start, sharding=sharding, actuator=actuator,
                          actuator_id=actuator_id, checkpoint_dir=checkpoint_dir, resume=resume, progress=progress,
-                         on_stage=on_stage, then=then)
+                         on_stage=on_stage, then=then, ahead=ahead)
 
 
 def _pipeline(arm, cfg, controller, settings, *, start, sharding, actuator, actuator_id, checkpoint_dir, resume,
-              progress, on_stage, then) -> dict:
+              progress, on_stage, then, ahead=True) -> dict:
     base = _start(arm, cfg, controller, start)
     plan = _plan(arm, cfg, controller, settings, sharding, actuator)
     checks = named_checks(arm, cfg, settings, controller, actuator)  # compiled once for all stages
-    ahead = []
-    if PRECOMPILE:  # each task binds the start: the loop below moves `base` on while they run
-        ahead = ahead_tasks(arm, cfg, controller, settings, base, checks=checks, sharding=sharding,
+    tasks = []
+    if PRECOMPILE and ahead:  # each task binds the start: the loop below moves `base` on while they run
+        tasks = ahead_tasks(arm, cfg, controller, settings, base, checks=checks, sharding=sharding,
                             actuator=actuator, first=False)
         if then is not None and _stages_ahead():
             nxt = _start(arm, cfg, then, None)
-            ahead += ahead_tasks(arm, cfg, then, settings, nxt, checks="auto", sharding=sharding, actuator=actuator)
-    workers = compile_ahead(ahead)
+            tasks += ahead_tasks(arm, cfg, then, settings, nxt, checks="auto", sharding=sharding, actuator=actuator)
+    workers = compile_ahead(tasks)
     try:
         out = {}
         for tag, st_settings, make in plan:

@@ -20,9 +20,12 @@ import time
 import jax
 import jax.numpy as jnp
 
-# How long a searching thread's call waits for the other searching threads at the same
-# program before it launches without them (a safety bound: a partner between two of its
-# generations arrives within milliseconds; one that left its loop deregisters at once).
+# A searching thread's call waits for the other searching threads at the same program whose
+# last call there is at most RECENT_S old (a partner between two generations comes back within
+# milliseconds; one that compiles, or left its loop, is not waited for), and never longer than
+# WAIT_S. On the 2-core CPU a fixed 2 s wait cost a two-seed search 6 of its 10 s: the partner
+# was compiling its stage's small programs.
+RECENT_S = 1.0
 WAIT_S = 2.0
 
 _COND = threading.Condition()
@@ -72,19 +75,16 @@ def searching():
             _COND.notify_all()  # whoever waits for this thread stops waiting
 
 
+@jax.jit
+def _concat(parts):
+    """The parts' leaves joined on axis 0 (always `width` parts: a call alone repeats itself, so
+    each program structure compiles one join, not one per count of calls)."""
+    return jax.tree_util.tree_map(lambda *v: jnp.concatenate(v), *parts)
+
+
 @functools.partial(jax.jit, static_argnums=1)
-def _concat(parts, n_total: int):
-    """The parts' leaves joined on axis 0, then padded to n_total rows with copies of the first part."""
-    def join(*v):
-        x = jnp.concatenate(v)
-        reps = -(-n_total // v[0].shape[0])
-        pad = jnp.concatenate([v[0]] * reps)[: n_total - x.shape[0]]
-        return jnp.concatenate([x, pad]) if n_total > x.shape[0] else x
-    return jax.tree_util.tree_map(join, *parts)
-
-
-@functools.partial(jax.jit, static_argnums=(1, 2))
-def _split(out, n: int, k: int):
+def _split(out, k: int):
+    n = jax.tree_util.tree_leaves(out)[0].shape[0] // k
     return tuple(jax.tree_util.tree_map(lambda v: v[i * n:(i + 1) * n], out) for i in range(k))
 
 
@@ -101,6 +101,7 @@ class Merged:
     def __init__(self, fn):
         self.fn = fn
         self._open: list[_Slot] = []
+        self._last: dict = {}  # searching thread -> when it last called here
         self.launches = 0  # launches made inside merging()
         self.shared = 0  # of them, launches that carried more than one call
 
@@ -112,15 +113,17 @@ class Merged:
         slot = _Slot(args, me)
         with _COND:
             searching_here = me in _STATE["at"]
+            now = time.monotonic()
             if searching_here:
                 _STATE["at"][me] = self
+                self._last[me] = now
             self._open.append(slot)
             group = self._take_if_ready(W)
             if group is None and searching_here:
-                deadline = time.monotonic() + WAIT_S
+                deadline = now + WAIT_S
                 _COND.notify_all()  # a waiter may now see everyone here
                 while not slot.closed:
-                    left = deadline - time.monotonic()
+                    left = min(deadline, self._stale_at()) - time.monotonic()
                     if left <= 0:
                         group = self._take()
                         break
@@ -143,11 +146,19 @@ class Merged:
         program has a call in it; else None. Under _COND."""
         if not self._open:
             return None
-        if len(self._open) < W:
-            expected = {t for t, m in _STATE["at"].items() if m is self}
-            if not expected <= {s.thread for s in self._open}:
-                return None
+        if len(self._open) < W and self._awaited():
+            return None
         return self._take()
+
+    def _awaited(self) -> list:
+        """Searching threads at this program, recently here, with no call in the open group."""
+        now, pending = time.monotonic(), {s.thread for s in self._open}
+        return [t for t, m in _STATE["at"].items()
+                if m is self and t not in pending and now - self._last.get(t, -1e9) < RECENT_S]
+
+    def _stale_at(self) -> float:
+        """When the last awaited thread stops counting as recent."""
+        return max((self._last[t] + RECENT_S for t in self._awaited()), default=0.0)
 
     def _take(self):
         group, self._open = self._open[: _STATE["width"]], self._open[_STATE["width"]:]
@@ -158,14 +169,13 @@ class Merged:
 
     def _launch(self, group, W):
         try:
-            n = jax.tree_util.tree_leaves(group[0].args)[0].shape[0]
-            shapes = [jax.tree_util.tree_map(lambda v: v.shape, s.args) for s in group]
+            shapes = [jax.tree_util.tree_map(lambda v: (v.shape, v.dtype), s.args) for s in group]
             if any(sh != shapes[0] for sh in shapes[1:]):  # unlike batches: each goes alone
                 for s in group:
-                    s.result = _split(self.fn(*_concat((s.args,), W * n)), n, 1)[0]
+                    s.result = _split(self.fn(*_concat((s.args,) * W)), W)[0]
             else:
-                out = self.fn(*_concat(tuple(s.args for s in group), W * n))
-                for s, r in zip(group, _split(out, n, len(group))):
+                parts = tuple(s.args for s in group) + (group[0].args,) * (W - len(group))
+                for s, r in zip(group, _split(self.fn(*_concat(parts)), W)):
                     s.result = r
             with _COND:
                 self.launches += 1
