@@ -10,6 +10,7 @@ state's leaves; `tune.run_search` drives either optimiser the same way.
 """
 from __future__ import annotations
 
+import functools
 from typing import Callable, NamedTuple
 
 import jax
@@ -83,6 +84,10 @@ def cma_optimizer(population: int, nj: int, d: int, std_init: float) -> Optimize
     return Optimizer("cma", init, tell)
 
 
+# One optimiser per setting for the process: its step is jitted inside, and a new one per search
+# traced and compiled the step again for every stage, restart and seed (the GA's step at
+# population 400: 24 s of XLA compile on the 2-core CPU, each time). The closures hold no state.
+@functools.lru_cache(maxsize=64)
 def make(name: str, c: ga.GAConfig, nj: int, d: int, cma_std: float) -> Optimizer:
     if name == "ga":
         return ga_optimizer(c, nj, d)
