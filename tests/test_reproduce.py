@@ -212,3 +212,48 @@ def test_experiments_ahead_runs_every_batch_the_experiments_run(monkeypatch, cfg
     assert sorted(calls["warm"]) == sorted(calls["exp"]) and len(calls["warm"]) >= 4
     assert {(w, n) for w, n, *_ in calls["warm"]} >= {("sim", "square"), ("twin", "square"), ("sim", "disturbance"),
                                                          ("twin", "disturbance")}
+
+
+def test_on_a_gpu_the_network_is_made_beside_the_ideal_tunes(tmp_path, monkeypatch):
+    """Where pipelines compile ahead, the twin's log and the network (only the network variant
+    needs them) are made in a thread while the ideal variant tunes; the network variant waits
+    for them. Elsewhere they come first."""
+    import threading
+    from drsmc_jax import tune as tune_mod
+
+    class Stop(Exception):
+        pass
+
+    ideal_running, order = threading.Event(), []
+
+    def fake_net(args, cfg, out):
+        if beside[0]:
+            assert ideal_running.wait(30), "the network waited for the ideal tunes"
+        order.append(("net", threading.current_thread() is threading.main_thread()))
+        return tmp_path / "net.npz"
+
+    def fake_tunes(args, cfg, arm, sharding, folder, act=None, act_id=""):
+        order.append(("tune", folder.name, act))
+        if folder.name == "tune":
+            ideal_running.set()
+        return {s: {} for s in args.seed_list}
+
+    monkeypatch.setattr(reproduce, "actuation_net", fake_net)
+    monkeypatch.setattr(reproduce.tuning_cli, "load_actuator", lambda path, arm: ("NET", "id"))
+    monkeypatch.setattr(reproduce, "first_ahead", lambda *a, **k: [])
+    monkeypatch.setattr(reproduce, "tune_seeds", fake_tunes)
+    monkeypatch.setattr(reproduce, "load_all", lambda arm, paths: {})
+    monkeypatch.setattr(reproduce, "experiments", lambda *a, **k: (_ for _ in ()).throw(Stop()))
+    monkeypatch.setattr(reproduce, "EXPERIMENTS_AHEAD", False)
+    for on in (True, False):
+        beside = [on]
+        order.clear()
+        ideal_running.clear()
+        monkeypatch.setattr(tune_mod, "compiles_ahead", lambda: on)
+        monkeypatch.setattr(reproduce, "merges_seeds", lambda args: False)
+        with pytest.raises(Stop):
+            reproduce.main(["--out", str(tmp_path / str(on)), "--seeds", "0"])
+        if on:
+            assert order == [("tune", "tune", None), ("net", False), ("tune", "tune_net", "NET")]
+        else:
+            assert order == [("net", True), ("tune", "tune", None), ("tune", "tune_net", "NET")]

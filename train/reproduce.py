@@ -228,6 +228,11 @@ def first_ahead(args, cfg, arm, sharding, actuator, folder: pathlib.Path, names=
     return api.compile_ahead(tasks)
 
 
+# Where pipelines compile ahead (a GPU) the twin's log and the network are made in a thread beside
+# the ideal tunes, which do not need them: on one H100 they took the first 47 s of a cold run
+# before any tune began (2026-12-22). On the CPU they go first, the cores being the tunes'.
+NET_BESIDE = True
+
 # The network variant's first programs compile ahead for every controller, not only the first,
 # while the ideal tunes run: its kernels take Triton 50-120 s each on the GPU host (2026-12-22),
 # longer than the pipeline before each, which then waited for them (`pipeline(then=)`).
@@ -637,19 +642,31 @@ def main(argv=None):
     gains, gain_paths = {}, {}
     merged = tune.merging(len(args.seed_list)) if merges_seeds(args) else contextlib.nullcontext()
     with tune.shared_scorers(), merged:  # every seed's stages trace their programs once
-        # (with nothing to overlap, the first pipeline would compile the same programs beside them)
-        ahead = [] if args.skip_actuator else first_ahead(args, cfg, arm, sharding, None, out / "tune")
-        if not args.skip_actuator:  # first: the robot's gains are tuned through it
-            t0 = time.perf_counter()
-            net = actuation_net(args, cfg, out)
-            timings["actuation_net_s"] = time.perf_counter() - t0
-            actuators["network"] = tuning_cli.load_actuator(net, arm)
+        def make_net():  # the twin's log and the network (Fig. 3), then its first programs ahead
+            t1 = time.perf_counter()
+            path = actuation_net(args, cfg, out)
+            timings["actuation_net_s"] = time.perf_counter() - t1
+            actuators["network"] = tuning_cli.load_actuator(path, arm)
+            return path, first_ahead(args, cfg, arm, sharding, actuators["network"][0], out / "tune_net",
+                                     names=NAMES if NETWORK_AHEAD_ALL and tune.compiles_ahead() else None)
+
+        beside = not args.skip_actuator and not args.skip_tune and NET_BESIDE and tune.compiles_ahead()
+        net_job, ahead = None, []
+        if beside:  # only the network variant needs it: made beside the ideal tunes
+            net_pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="network")
+            net_job = net_pool.submit(make_net)
+            net_pool.shutdown(wait=False)  # the job runs on; its thread ends with it
+        elif not args.skip_actuator:  # first: the robot's gains are tuned through it
+            # (with nothing to overlap, the first pipeline would compile the same programs beside them)
+            ahead = first_ahead(args, cfg, arm, sharding, None, out / "tune")
+            net, more = make_net()
+            ahead += more
         t0 = time.perf_counter()
-        if net is not None:
-            ahead += first_ahead(args, cfg, arm, sharding, actuators["network"][0], out / "tune_net",
-                                 names=NAMES if NETWORK_AHEAD_ALL and tune.compiles_ahead() else None)
         ev = Evaluator(arm, cfg)
         for label, tname, gname in variants:
+            if label == "network" and net_job is not None:
+                net, more = net_job.result()  # its failure stops the run here, the ideal tunes kept
+                ahead += more
             if label == variants[-1][0] and EXPERIMENTS_AHEAD and tune.compiles_ahead() and not args.skip_tune:
                 start = {n: cfglib.default_gains(cfg, controllers.make(n, arm), arm.nj, arm) for n in NAMES}
                 both = {s: start for s in args.seed_list}
