@@ -94,3 +94,30 @@ def test_merged_call_outside_a_search_pads_and_splits():
     with pytest.raises(ValueError, match="at least 1"):
         with merge.merging(0):
             pass
+
+
+def test_the_search_copies_back_only_at_its_ends_and_chooses_as_with_a_copy_each_generation(flat, monkeypatch):
+    """run_search keeps each generation's best on the device (the host queues the next
+    generations meanwhile); copying every generation back, as before, makes the same choices,
+    and train.bench --search times both."""
+    from train import bench
+    cfg, a, seeds = flat
+    s = seeds[0]
+    with tune.shared_scorers():
+        st = tune.law_stage(a, cfg, "smc", s)
+        calls = []
+        get = jax.device_get
+        monkeypatch.setattr(jax, "device_get", lambda x: calls.append(1) or get(x))
+        lazy = tune.run_search(st, s, nj=a.nj, progress=False)
+        n_lazy = len(calls)
+        eager = tune.run_search(st, s, nj=a.nj, progress=False, sync_each_generation=True)
+        monkeypatch.setattr(jax, "device_get", get)
+        G = s.ga.generations
+        assert n_lazy == 3  # the first generation (it compiles), the rest at once, the result
+        assert len(calls) - n_lazy == G + 2
+        for name in ("genes", "fitness", "history", "hall"):
+            np.testing.assert_array_equal(getattr(lazy, name), getattr(eager, name), err_msg=name)
+        assert lazy.history.shape == (G, a.nj) and np.isfinite(lazy.evals_per_s)
+        r = bench.bench_search(a, cfg, "smc", "fused", repeats=1)  # raises where the modes choose apart
+    for mode in ("sync_each_generation", "default"):
+        assert len(r[mode]["seconds"]) == 1 and r[mode]["ms_per_generation"] > 0

@@ -5,6 +5,7 @@
     python -m train.bench --grad --skip-loop --controller drsmc --batches 1600 --horizon 2000 \\
         [--config configs/paper.toml]
     python -m train.bench --unroll 1,4 --batches 400,1600   # lax.scan unroll side by side
+    python -m train.bench --search --skip-loop --controller pid [--search-seeds 2] [--config configs/paper.toml]
 
 Steps/s counts control steps x batch elements (one control step = n_substeps
 physics steps; default 1). MuJoCo C is measured in the same process on the
@@ -46,6 +47,12 @@ def build_parser():
     p.add_argument("--loops", default="scan,fused",
                    help="comma list of closed loops measured side by side on the fused plant step: scan (vmapped "
                    "lax.scan), fused (drsmc_jax/fused.py; one Pallas kernel on a GPU); MJX rows use scan")
+    p.add_argument("--search", action="store_true",
+                   help="time whole law-stage searches (tune.run_search) at the config's [tune] budget: a copy "
+                   "back each generation (as before 2026-12-22) vs the default, alternated in one process")
+    p.add_argument("--search-seeds", type=int, default=1,
+                   help="with --search: tuning seeds searching at once in threads, their kernel launches merged "
+                   "(as train.reproduce runs them on a GPU)")
     p.add_argument("--grad", action="store_true",
                    help="time forward vs jax.value_and_grad of the smooth law loss at each --batches, --horizon")
     return p
@@ -256,6 +263,56 @@ def bench_ga(arm, cfg, name: str, repeats: int = 3, unroll: int | None = None, l
     return out
 
 
+def bench_search(arm, cfg, name: str, loop: str, repeats: int = 3, seeds: int = 1) -> dict:
+    """Wall seconds of whole law-stage searches (tune.run_search, no progress bar) after a first
+    that compiles: each generation's best copied back before the next is queued
+    (sync_each_generation, as before 2026-12-22) and the default (copied at checkpoints and the
+    end), alternated. With seeds > 1, that many tuning seeds search at once in threads, their
+    launches merged on the kernel path (tune.merging, as train.reproduce runs its seeds)."""
+    import contextlib
+    import threading
+    base = dataclasses.replace(tune.settings_from_config(cfg), loop=loop)
+    runs = [dataclasses.replace(base, seed=base.seed + k) for k in range(seeds)]
+    modes = ("sync_each_generation", "default")
+    times = {m: [] for m in modes}
+    with tune.shared_scorers(), (tune.merging(seeds) if seeds > 1 else contextlib.nullcontext()):
+        built = [tune.law_stage(arm, cfg, name, s) for s in runs]
+
+        def search(i, sync, out, errors):
+            try:
+                out[i] = tune.run_search(built[i], runs[i], nj=arm.nj, progress=False, sync_each_generation=sync)
+            except BaseException as exc:  # re-raised below
+                errors.append(exc)
+
+        def run_all(sync):
+            out, errors = [None] * seeds, []
+            threads = [threading.Thread(target=search, args=(i, sync, out, errors)) for i in range(seeds)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+            if errors:
+                raise errors[0]
+            return out
+
+        t0 = time.perf_counter()
+        first = run_all(False)
+        out = {"compile_and_first_s": time.perf_counter() - t0, "generations": base.ga.generations, "seeds": seeds}
+        for _ in range(repeats):
+            for mode in modes:
+                t0 = time.perf_counter()
+                res = run_all(mode == "sync_each_generation")
+                times[mode].append(time.perf_counter() - t0)
+                for r, f in zip(res, first):  # the same searches either way
+                    if not np.array_equal(r.genes, f.genes):
+                        raise RuntimeError(f"{name}: the {mode} search chose other genes than the first")
+    G, n = base.ga.generations, base.ga.population * base.n_scenarios * seeds
+    for mode, v in times.items():
+        sec = float(np.median(v))
+        out[mode] = {"seconds": v, "ms_per_generation": 1e3 * sec / G, "candidate_evals_per_s": G * n / sec}
+    return out
+
+
 def bench_grad(arm, cfg, name: str, batch: int, horizon: int, repeats: int = 3) -> dict:
     """Forward and jax.value_and_grad of the law stage's smooth, checkpointed loss
     (tune.law_stage(..., smooth=True).loss: J_e of tanh/fhan-smoothed laws) summed
@@ -348,6 +405,8 @@ def main(argv=None):
             raise SystemExit(f"error: unknown actuator {a!r} (ideal, mlp)")
     law_w = tune.settings_from_config(cfg).law_w
     loops = args.loops.split(",")
+    if args.search_seeds < 1:
+        raise SystemExit(f"error: --search-seeds must be at least 1, got {args.search_seeds}")
     for lp in loops:
         if lp not in ("scan", "fused"):
             raise SystemExit(f"error: unknown loop {lp!r} (scan, fused)")
@@ -396,6 +455,27 @@ def main(argv=None):
                               f"{v['compile_s']:>13.1f}", flush=True)
                 print(f"{name:<10}{be:>8}{lp:>7} estimated pipeline time (ESO + law + fine-tune, {t['generations']} "
                       f"generations): {r['pipeline_estimate_s']:.0f} s")
+    if args.search:
+        t = cfg["tune"]
+        T = int(round(float(t["horizon_s"]) / arm.dt))
+        print(f"law-stage searches at population {t['population']}, {t['n_scenarios']} scenarios/candidate, "
+              f"{T}-step rollouts, {t['generations']} generations, no progress bar, {args.search_seeds} seed(s) at "
+              f"once; medians of 3, alternated (ms/generation: the wall time over the generations):")
+        print(f"{'controller':<10}{'backend':>8}{'loop':>7}{'copy back':>22}{'s/search':>10}{'ms/generation':>15}"
+              f"{'candidate-evals/s':>19}{'vs each gen':>13}")
+        results["search"] = {}
+        for name, (be, arm_b) in ((n, x) for n in names for x in arms.items()):
+            for lp in loops:
+                if lp == "fused" and fused.supported(arm_b):
+                    continue
+                r = bench_search(arm_b, cfg, name, lp, seeds=args.search_seeds)
+                results["search"][f"{name}/{be}/{lp}"] = r
+                ref = r["sync_each_generation"]["ms_per_generation"]
+                for mode, label in (("sync_each_generation", "each generation"), ("default", "checkpoints, end")):
+                    v = r[mode]
+                    print(f"{name:<10}{be:>8}{lp:>7}{label:>22}{float(np.median(v['seconds'])):>10.3f}"
+                          f"{v['ms_per_generation']:>15.2f}{v['candidate_evals_per_s']:>19,.0f}"
+                          f"{ref / v['ms_per_generation']:>12.2f}x", flush=True)
     if args.grad:
         print(f"gradient through the rollout ({args.horizon} steps, jax.checkpoint on the scan body), "
               f"smooth law loss of tune.law_stage:")

@@ -108,7 +108,8 @@ class _Ahead:
 
 def run_search(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt: pathlib.Path | None = None,
                resume: bool = False, progress: bool = True, fingerprint_extra: str = "",
-               stop_after: int | None = None, sharding=None, provenance: dict | None = None) -> GAResult:
+               stop_after: int | None = None, sharding=None, provenance: dict | None = None,
+               sync_each_generation: bool = False) -> GAResult:
     """Run settings.optimizer ("ga": the paper's GA, "cma": CMA-ES; drsmc_jax.optim) for
     settings.ga.generations, checkpointing its state every settings.checkpoint_every.
 
@@ -120,7 +121,13 @@ def run_search(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt:
     `stop_after` ends the run early after that many generations (to test resume).
     `provenance`: whatever else the result depends on (config, start gains); a
     resume is refused when any of it, or the stage's own settings, differ, and the
-    refusal names each difference."""
+    refusal names each difference.
+
+    A generation's best (fitness and genes) stays on the device until a checkpoint, the
+    progress bar or the end copies it back, so the host queues the next generations while the
+    device runs this one (JAX's async dispatch) instead of waiting for each; the choices are the
+    same. `sync_each_generation` copies every generation back, as before (kept to measure the
+    difference: train.bench --search)."""
     c = settings.ga
     d = len(stage.space.names)
     base_key = jax.random.PRNGKey(settings.seed)
@@ -155,20 +162,25 @@ def run_search(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt:
             bar = None
     fit, val_best = None, None
     ahead = None if stage.draw_ahead is None else _Ahead(stage, base_key, stages.DRAW_AHEAD)
-    t_eval, n_eval = 0.0, 0
+    pending = []  # generations' (genes of the best, best fitness) not yet copied back
+
+    def copy_back():  # one copy for every generation since the last
+        for g_best, best in jax.device_get(pending):
+            hall.append(g_best)
+            history.append(best)
+        pending.clear()
+
     t0 = time.perf_counter()
+    t_first = None  # after the first generation: its call compiles
     g = start
     with merge.searching():  # seed batching (merge.merging): a run in another thread may share launches
         for g in range(start, c.generations):
             k_sc, k_ga = _gen_keys(base_key, g)
-            te = time.perf_counter()
             fit = stage.fitness(genes, k_sc) if ahead is None else ahead.fitness(genes, g)
-            g_best, best = jax.device_get(_best_of(genes, fit))  # one program and one copy a generation
-            if g > start:  # the first call compiles
-                t_eval += time.perf_counter() - te
-                n_eval += c.population * settings.n_scenarios
-            history.append(best)
-            hall.append(g_best)
+            pending.append(_best_of(genes, fit))  # one program a generation
+            if t_first is None or sync_each_generation or bar is not None:
+                copy_back()
+                t_first = time.perf_counter() if t_first is None else t_first
             if g + 1 < c.generations:
                 state = opt.tell(k_ga, state, fit, g)
                 genes = state["genes"]
@@ -185,18 +197,25 @@ def run_search(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt:
                 bar.update(1)
             done = g + 1
             if ckpt is not None and (done % settings.checkpoint_every == 0 or done == c.generations):
+                copy_back()
                 save_npz_atomic(ckpt, **{k: np.asarray(v) for k, v in optim.leaves(state).items()},
                                 genes=np.asarray(genes), generation=done, history=np.asarray(history),
                                 hall=np.asarray(hall), fingerprint=fp, last_fitness=np.asarray(fit),
                                 identity=json.dumps(ident, sort_keys=True))
             if stop_after is not None and done >= stop_after:
                 break
+        copy_back()
+    t_end = time.perf_counter()
+    # candidate evaluations a second over the generations after the first, their GA steps included
+    n_eval = (len(history) - start - 1) * c.population * settings.n_scenarios
+    evals_per_s = n_eval / (t_end - t_first) if t_first is not None and n_eval > 0 else float("nan")
     if bar is not None:
         bar.close()
     if fit is None:  # resumed a finished run
         fit = jnp.asarray(np.load(ckpt)["last_fitness"])
+    genes, fit = jax.device_get((genes, fit))
     return GAResult(np.asarray(genes), np.asarray(fit), np.asarray(history), np.asarray(hall), len(history),
-                    time.perf_counter() - t0, n_eval / t_eval if t_eval > 0 else float("nan"))
+                    t_end - t0, evals_per_s)
 
 
 def _mean_or_inf(J) -> float:
