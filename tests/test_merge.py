@@ -121,3 +121,18 @@ def test_the_search_copies_back_only_at_its_ends_and_chooses_as_with_a_copy_each
         r = bench.bench_search(a, cfg, "smc", "fused", repeats=1)  # raises where the modes choose apart
     for mode in ("sync_each_generation", "default"):
         assert len(r[mode]["seconds"]) == 1 and r[mode]["ms_per_generation"] > 0
+
+
+def test_the_progress_bar_scores_every_generations_best_on_the_validation_draw(flat, capsys):
+    """The bar's running best is the best over every generation's best set on the validation
+    scenarios, scored stages.EVAL_BATCH generations a call."""
+    from drsmc_jax.tune.space import stage_params
+    cfg, a, seeds = flat
+    s = seeds[0]
+    with tune.shared_scorers():
+        st = tune.law_stage(a, cfg, "smc", s)
+        res = tune.run_search(st, s, nj=a.nj, progress=True)
+        jv = np.asarray(st.evaluate(stage_params(st, jnp.asarray(res.hall))))  # (G, nj), independently
+    assert s.ga.generations > stages.EVAL_BATCH  # a full call and a partial one
+    shown = capsys.readouterr().err.split("best so far ")[-1].split(" ")[0]
+    assert shown == f"{np.mean(jv.min(axis=0)):.4g}", shown

@@ -124,7 +124,7 @@ def run_search(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt:
     refusal names each difference.
 
     A generation's best (fitness and genes) stays on the device until a checkpoint, the
-    progress bar or the end copies it back, so the host queues the next generations while the
+    progress bar's scoring (every stages.EVAL_BATCH generations) or the end copies it back, so the host queues the next generations while the
     device runs this one (JAX's async dispatch) instead of waiting for each; the choices are the
     same. `sync_each_generation` copies every generation back, as before (kept to measure the
     difference: train.bench --search)."""
@@ -163,6 +163,7 @@ def run_search(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt:
     fit, val_best = None, None
     ahead = None if stage.draw_ahead is None else _Ahead(stage, base_key, stages.DRAW_AHEAD)
     pending = []  # generations' (genes of the best, best fitness) not yet copied back
+    val_from = len(hall)  # the first generation the progress bar has not scored yet
 
     def copy_back():  # one copy for every generation since the last
         for g_best, best in jax.device_get(pending):
@@ -178,7 +179,7 @@ def run_search(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt:
             k_sc, k_ga = _gen_keys(base_key, g)
             fit = stage.fitness(genes, k_sc) if ahead is None else ahead.fitness(genes, g)
             pending.append(_best_of(genes, fit))  # one program a generation
-            if t_first is None or sync_each_generation or bar is not None:
+            if t_first is None or sync_each_generation:
                 copy_back()
                 t_first = time.perf_counter() if t_first is None else t_first
             if g + 1 < c.generations:
@@ -186,16 +187,23 @@ def run_search(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt:
                 genes = state["genes"]
                 if sharding is not None:
                     genes = jax.device_put(genes, sharding)
-            if bar is not None:
-                # The training draw changes every generation, so its best jumps; the bar shows the
-                # generation's best set on the fixed validation scenarios and the running best there.
-                jv = np.asarray(stage.evaluate(stage_params(stage, jnp.asarray(hall[-1])[None])))[0]
-                val_best = jv if val_best is None else np.minimum(val_best, jv)
-                bar.set_postfix_str(f"validation {stage.name} J: this gen {_mean_or_inf(jv):.4g}, "
-                                    f"best so far {_mean_or_inf(val_best):.4g} (per joint "
-                                    f"{np.array2string(val_best, precision=3)})")
-                bar.update(1)
             done = g + 1
+            if bar is not None:
+                # The training draw changes every generation, so its best jumps; the bar shows each
+                # generation's best set on the fixed validation scenarios and the running best there,
+                # scored EVAL_BATCH generations a call: a call scores that many sets, given one or
+                # more (padded); one a generation cost the 2-core CPU's default DRSMC law stage
+                # 19-24 % of its time.
+                if done - val_from >= stages.EVAL_BATCH or done == c.generations or (
+                        stop_after is not None and done >= stop_after):
+                    copy_back()
+                    jv = np.asarray(stage.evaluate(stage_params(stage, jnp.asarray(np.stack(hall[val_from:])))))
+                    val_from = len(hall)
+                    val_best = np.min(jv if val_best is None else np.vstack([val_best[None], jv]), axis=0)
+                    bar.set_postfix_str(f"validation {stage.name} J: gen {done} {_mean_or_inf(jv[-1]):.4g}, "
+                                        f"best so far {_mean_or_inf(val_best):.4g} (per joint "
+                                        f"{np.array2string(val_best, precision=3)})", refresh=False)
+                bar.update(1)
             if ckpt is not None and (done % settings.checkpoint_every == 0 or done == c.generations):
                 copy_back()
                 save_npz_atomic(ckpt, **{k: np.asarray(v) for k, v in optim.leaves(state).items()},
