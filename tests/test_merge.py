@@ -33,7 +33,9 @@ def _search(cfg, a, s):
 def test_two_seeds_in_threads_share_launches_and_choose_as_alone(flat, monkeypatch):
     cfg, a, seeds = flat
     monkeypatch.setattr(stages, "FLAT_EVAL", True)
-    monkeypatch.setattr(merge, "WAIT_S", 30.0)  # a slow CI host must not split the pairs
+    # a slow or busy CI host must not split the pairs (a generation there took over RECENT_S once)
+    monkeypatch.setattr(merge, "WAIT_S", 30.0)
+    monkeypatch.setattr(merge, "RECENT_S", 30.0)
     with tune.shared_scorers():
         plain = [_search(cfg, a, s)[1] for s in seeds]  # no merging: each launch its own batch
         with tune.merging(2):
@@ -136,3 +138,40 @@ def test_the_progress_bar_scores_every_generations_best_on_the_validation_draw(f
     assert s.ga.generations > stages.EVAL_BATCH  # a full call and a partial one
     shown = capsys.readouterr().err.split("best so far ")[-1].split(" ")[0]
     assert shown == f"{np.mean(jv.min(axis=0)):.4g}", shown
+
+
+def test_two_seeds_eso_stages_share_programs_and_launches_and_choose_as_alone(flat, monkeypatch):
+    """The ESO stage's scorers are shared across tuning seeds too (inside shared_scorers), so
+    their searches merge like the law stages'."""
+    cfg, a, seeds = flat
+    monkeypatch.setattr(stages, "FLAT_EVAL", True)
+    monkeypatch.setattr(stages, "DRAW_AHEAD", 3)
+    monkeypatch.setattr(merge, "WAIT_S", 30.0)
+    monkeypatch.setattr(merge, "RECENT_S", 30.0)
+    alone = [tune.run_search(tune.eso_stage(a, cfg, "drsmc", s), s, nj=a.nj, progress=False) for s in seeds]
+    with tune.shared_scorers(), tune.merging(2):
+        built = [tune.eso_stage(a, cfg, "drsmc", s) for s in seeds]
+        progs = [v[1] for v in stages._SHARED["items"].values() if isinstance(v[1], dict) and "run" in v[1]]
+        assert len(progs) == 1  # one set of programs for both seeds
+        m = progs[0]["run"]
+        out, errors, start = {}, [], threading.Barrier(2)
+
+        def go(i):
+            try:
+                start.wait()
+                out[i] = tune.run_search(built[i], seeds[i], nj=a.nj, progress=False)
+            except BaseException as exc:  # pragma: no cover - reported below
+                errors.append(exc)
+
+        threads = [threading.Thread(target=go, args=(i,)) for i in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert not errors, errors
+    G = seeds[0].ga.generations
+    assert m.shared >= G - 2, (m.launches, m.shared)
+    for i in range(2):
+        for name in ("genes", "fitness", "history", "hall"):
+            np.testing.assert_array_equal(getattr(out[i], name), getattr(alone[i], name), err_msg=name)
+    assert not np.array_equal(out[0].genes, out[1].genes)

@@ -131,7 +131,8 @@ def test_eso_excitation_runs_in_chunks_of_the_training_draw(cfg, arm):
     key = jax.random.PRNGKey(7)
     d = st.sample(key)  # 5 scenarios in chunks of 2
     sc = tune.sample_scenarios(key, 5, arm, cfglib.q0_from_config(cfg, arm), s.train, s.horizon_s)
-    run, p = stages._excitation(arm, cfg, int(round(s.horizon_s / arm.dt)), 1)
+    p = cfglib.default_gains(cfg, controllers.make("pid", arm), arm.nj, arm)
+    run = stages._excitation(arm, p, cfglib.sensor_from_config(cfg), int(round(s.horizon_s / arm.dt)), 1)
     tr = jax.jit(run)(p, sc)
     assert d["y"].shape == tr.q_meas.shape == (5, 500, arm.nj) and d["acc"].shape == d["u"].shape
     for f, v in (("y", tr.q_meas), ("q", tr.q), ("dq", tr.dq), ("u", tr.tau), ("diverged", tr.diverged)):

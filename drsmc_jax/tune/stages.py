@@ -302,21 +302,21 @@ class Stage(NamedTuple):
     draw_ahead: Callable | None = None
 
 
-def _excitation(arm, cfg, horizon, unroll: int, use_fused: bool = False):
+def _excitation(arm, p, sensor, horizon, unroll: int, use_fused: bool = False):
+    """The ESO stage's excitation: the arm under PID gains p, recorded; (params, scenarios) -> trace."""
     pid = controllers.make("pid", arm)
-    p = default_gains(cfg, pid, arm.nj, arm)
     rec = ("q", "dq", "q_meas", "tau")
     if use_fused:
-        frun = fused.make_batched(arm, pid, horizon, sensor=sensor_from_config(cfg), record=rec)
+        frun = fused.make_batched(arm, pid, horizon, sensor=sensor, record=rec)
 
         def run(params, sc):
             S = sc.q0.shape[0]
             out = frun(jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (S,) + x.shape), params), sc)
             return fused.as_trace(out)
 
-        return run, p
-    run = make_rollout(arm, pid, horizon, sensor=sensor_from_config(cfg), record=rec, unroll=unroll)
-    return jax.vmap(run, in_axes=(None, 0)), p
+        return run
+    run = make_rollout(arm, pid, horizon, sensor=sensor, record=rec, unroll=unroll)
+    return jax.vmap(run, in_axes=(None, 0))
 
 
 def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None, sharding=None) -> Stage:
@@ -326,10 +326,35 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     ctrl = controllers.make(controller, arm)
     base = default_gains(cfg, ctrl, arm.nj, arm) if base is None else base
     space = space_for(cfg, f"eso_{controller}", ctrl.params_type, arm.nj)
-    horizon = int(round(settings.horizon_s / arm.dt))
     use_fused = fused.chosen(settings.loop, arm)
-    excite, pid_p = _excitation(arm, cfg, horizon, settings.unroll, use_fused)
     q0 = q0_from_config(cfg, arm)
+    sensor = sensor_from_config(cfg)
+    pid_p = default_gains(cfg, controllers.make("pid", arm), arm.nj, arm)  # the excitation's PID
+    ahead = draw_ahead_block(use_fused)
+    # Inside shared_scorers() the tuning seeds' ESO stages share these functions, so their
+    # programs are traced once and, under merge.merging(), their searches share launches.
+    key = ("eso", id(arm), controller, tuple(np.ravel(q0).tolist()), sensor,
+           repr(jax.tree_util.tree_map(lambda x: np.asarray(x).tolist(), pid_p)), repr(settings.eso_w),
+           repr(settings.train), settings.horizon_s, settings.loop, settings.unroll, settings.n_scenarios,
+           settings.eso_floor(controller), use_fused, ahead)
+    data, data_ahead, score, feasible, paired, replay = _shared(key, (arm,), lambda: _eso_scoring(
+        arm, controller, settings, use_fused, q0, sensor, pid_p, ahead))
+    fitness, evaluate, fitness_on = _scorers(data, score, feasible, base, space, settings, sharding, jit_draw=False,
+                                             paired=paired if flat_eval(use_fused) else None)
+
+    def loss(g, d):
+        p = assemble(base, space, space.decode(g))
+        return jnp.mean(jax.vmap(lambda dd: replay(p, dd))(d), axis=0)
+
+    return Stage("eso", space, base, fitness, evaluate, loss,
+                 lambda key: data(key, settings.refine_scenarios), jax.jit(feasible),  # one program, eager
+                 fitness_on=fitness_on if ahead > 1 else None, draw_ahead=data_ahead if ahead > 1 else None)
+
+
+def _eso_scoring(arm, controller, settings, use_fused, q0, sensor, pid_p, ahead):
+    """The ESO stage's scoring functions: (data, data_ahead, score, feasible, paired, replay)."""
+    horizon = int(round(settings.horizon_s / arm.dt))
+    excite = _excitation(arm, pid_p, sensor, horizon, settings.unroll, use_fused)
     dt = arm.dt
     w = settings.eso_w
     nom = make_nominal(arm)
@@ -355,9 +380,8 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
                      static_argnums=1)
     excite_chunk = jax.jit(excited)
     # On a GPU the excitation of one generation's few scenarios costs a kernel's latency, about
-    # what a few hundred cost: the search then draws DRAW_AHEAD generations in one run, and every
-    # other draw (validation, refinement) goes in chunks of that size, one compiled program.
-    ahead = draw_ahead_block(use_fused)
+    # what a few hundred cost: the search then draws DRAW_AHEAD generations in one run (`ahead`),
+    # and every other draw (validation, refinement) goes in chunks of that size, one compiled program.
     chunk = S_run * ahead
 
     def data(key, S):
@@ -432,16 +456,7 @@ def eso_stage(arm, cfg: dict, controller: str, settings: TuneSettings, base=None
     def paired(pp, dd):
         return jnp.where(dd["diverged"][:, None], jnp.inf, replay_paired(pp, dd))
 
-    fitness, evaluate, fitness_on = _scorers(data, score, feasible, base, space, settings, sharding, jit_draw=False,
-                                             paired=paired if flat_eval(use_fused) else None)
-
-    def loss(g, d):
-        p = assemble(base, space, space.decode(g))
-        return jnp.mean(jax.vmap(lambda dd: replay(p, dd))(d), axis=0)
-
-    return Stage("eso", space, base, fitness, evaluate, loss,
-                 lambda key: data(key, settings.refine_scenarios), jax.jit(feasible),  # one program, eager
-                 fitness_on=fitness_on if ahead > 1 else None, draw_ahead=data_ahead if ahead > 1 else None)
+    return data, data_ahead, score, feasible, paired, replay
 
 
 def without_observer(cfg: dict, table: str, params_type) -> dict:
