@@ -1,5 +1,6 @@
 """Seed batching (drsmc_jax/tune/merge.py): two tuning seeds searching in threads share the
 kernel path's launches and make the same choices, bit for bit, as each seed alone."""
+import concurrent.futures
 import dataclasses
 import threading
 
@@ -30,6 +31,20 @@ def _search(cfg, a, s):
     return st, tune.run_search(st, s, nj=a.nj, progress=False)
 
 
+def _in_threads(built, seeds, a) -> list:
+    """Each seed's search of its stage in a thread of its own, started together; the results in
+    order (a search's failure raised here)."""
+    start = threading.Barrier(len(built))
+
+    def go(i):
+        start.wait()
+        return tune.run_search(built[i], seeds[i], nj=a.nj, progress=False)
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=len(built)) as pool:
+        futures = [pool.submit(go, i) for i in range(len(built))]
+        return [f.result() for f in futures]
+
+
 def test_two_seeds_in_threads_share_launches_and_choose_as_alone(flat, monkeypatch):
     cfg, a, seeds = flat
     monkeypatch.setattr(stages, "FLAT_EVAL", True)
@@ -45,24 +60,7 @@ def test_two_seeds_in_threads_share_launches_and_choose_as_alone(flat, monkeypat
             assert len(progs) == 1
             m = progs[0]["run"]
             before = (m.launches, m.shared)
-            out, errors = {}, []
-            built = [tune.law_stage(a, cfg, "smc", s) for s in seeds]
-            start = threading.Barrier(2)
-
-            def go(i):
-                try:
-                    start.wait()
-                    out[i] = tune.run_search(built[i], seeds[i], nj=a.nj, progress=False)
-                except BaseException as exc:  # pragma: no cover - reported below
-                    errors.append(exc)
-
-            threads = [threading.Thread(target=go, args=(i,)) for i in range(2)]
-            for t in threads:
-                t.start()
-            for t in threads:
-                t.join()
-            assert not errors, errors
-            res = out
+            res = _in_threads([tune.law_stage(a, cfg, "smc", s) for s in seeds], seeds, a)
     launches, shared = m.launches - before[0], m.shared - before[1]
     G = seeds[0].ga.generations
     assert shared >= G - 2 and launches == 2 * G - shared, (launches, shared)  # in lockstep
@@ -154,21 +152,7 @@ def test_two_seeds_eso_stages_share_programs_and_launches_and_choose_as_alone(fl
         progs = [v[1] for v in stages._SHARED["items"].values() if isinstance(v[1], dict) and "run" in v[1]]
         assert len(progs) == 1  # one set of programs for both seeds
         m = progs[0]["run"]
-        out, errors, start = {}, [], threading.Barrier(2)
-
-        def go(i):
-            try:
-                start.wait()
-                out[i] = tune.run_search(built[i], seeds[i], nj=a.nj, progress=False)
-            except BaseException as exc:  # pragma: no cover - reported below
-                errors.append(exc)
-
-        threads = [threading.Thread(target=go, args=(i,)) for i in range(2)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
-        assert not errors, errors
+        out = _in_threads(built, seeds, a)
     G = seeds[0].ga.generations
     assert m.shared >= G - 2, (m.launches, m.shared)
     for i in range(2):

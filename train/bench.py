@@ -269,8 +269,8 @@ def bench_search(arm, cfg, name: str, loop: str, repeats: int = 3, seeds: int = 
     (sync_each_generation, as before 2026-12-22) and the default (copied at checkpoints and the
     end), alternated. With seeds > 1, that many tuning seeds search at once in threads, their
     launches merged on the kernel path (tune.merging, as train.reproduce runs its seeds)."""
+    import concurrent.futures
     import contextlib
-    import threading
     base = dataclasses.replace(tune.settings_from_config(cfg), loop=loop)
     runs = [dataclasses.replace(base, seed=base.seed + k) for k in range(seeds)]
     modes = ("sync_each_generation", "default")
@@ -278,22 +278,11 @@ def bench_search(arm, cfg, name: str, loop: str, repeats: int = 3, seeds: int = 
     with tune.shared_scorers(), (tune.merging(seeds) if seeds > 1 else contextlib.nullcontext()):
         built = [tune.law_stage(arm, cfg, name, s) for s in runs]
 
-        def search(i, sync, out, errors):
-            try:
-                out[i] = tune.run_search(built[i], runs[i], nj=arm.nj, progress=False, sync_each_generation=sync)
-            except BaseException as exc:  # re-raised below
-                errors.append(exc)
-
-        def run_all(sync):
-            out, errors = [None] * seeds, []
-            threads = [threading.Thread(target=search, args=(i, sync, out, errors)) for i in range(seeds)]
-            for t in threads:
-                t.start()
-            for t in threads:
-                t.join()
-            if errors:
-                raise errors[0]
-            return out
+        def run_all(sync):  # every seed's search in a thread of its own, at once; a failure raised
+            with concurrent.futures.ThreadPoolExecutor(max_workers=seeds) as pool:
+                futures = [pool.submit(tune.run_search, st, s, nj=arm.nj, progress=False, sync_each_generation=sync)
+                           for st, s in zip(built, runs)]
+                return [f.result() for f in futures]
 
         t0 = time.perf_counter()
         first = run_all(False)

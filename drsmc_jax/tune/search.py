@@ -188,14 +188,14 @@ def run_search(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt:
                 if sharding is not None:
                     genes = jax.device_put(genes, sharding)
             done = g + 1
+            last = done == c.generations or (stop_after is not None and done >= stop_after)
             if bar is not None:
                 # The training draw changes every generation, so its best jumps; the bar shows each
                 # generation's best set on the fixed validation scenarios and the running best there,
                 # scored EVAL_BATCH generations a call: a call scores that many sets, given one or
                 # more (padded); one a generation cost the 2-core CPU's default DRSMC law stage
                 # 19-24 % of its time.
-                if done - val_from >= stages.EVAL_BATCH or done == c.generations or (
-                        stop_after is not None and done >= stop_after):
+                if done - val_from >= stages.EVAL_BATCH or last:
                     copy_back()
                     jv = np.asarray(stage.evaluate(stage_params(stage, jnp.asarray(np.stack(hall[val_from:])))))
                     val_from = len(hall)
@@ -210,7 +210,7 @@ def run_search(stage: Stage, settings: TuneSettings, *, nj: int, seeds=(), ckpt:
                                 genes=np.asarray(genes), generation=done, history=np.asarray(history),
                                 hall=np.asarray(hall), fingerprint=fp, last_fitness=np.asarray(fit),
                                 identity=json.dumps(ident, sort_keys=True))
-            if stop_after is not None and done >= stop_after:
+            if last:
                 break
         copy_back()
     t_end = time.perf_counter()
