@@ -17,15 +17,23 @@ new process would compile again. A tiny DRSMC pipeline in a new process with the
 (2-core CPU, 2026-12-20, two runs each): 12.0-14.4 s of compiles and reads with every program
 kept, 17.7-19.5 s with the default; the first run wrote them at no visible cost (136.5 s
 against 136.4). JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS, if set, wins.
+
+The folder is kept under MAX_BYTES by `prune` when a command starts (the oldest written go
+first), not by JAX's own size limit: that one takes a lock on the folder for every read and
+write, gives up after 10 s, and each write lists the whole folder under it. In session 39's
+reproduce on an H100 (16 threads compiling) the lock timed out five times: entries were not
+written, and in the resumed call a read of the network guard's kernel failed, which then
+compiled again for 143 s (benchmarks/reproduce_paper_h100_s39/).
 """
 from __future__ import annotations
 
-import importlib.util
+import contextlib
 import os
 import pathlib
 
 ENV = "DRSMC_COMPILE_CACHE"
-MAX_BYTES = 2 * 1024 ** 3  # least recently used entries go beyond this (needs filelock)
+MAX_BYTES = 2 * 1024 ** 3  # the oldest written entries go beyond this (prune)
+SUFFIX = "-cache"  # JAX's name for an entry's file (the others beside it: "-atime")
 OFF = ("off", "0", "none", "false")
 
 
@@ -58,6 +66,30 @@ def enable(default: str | os.PathLike | None = None, min_compile_secs: float | N
     jax.config.update("jax_compilation_cache_dir", str(folder))
     if min_compile_secs is not None and "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_secs))
-    if importlib.util.find_spec("filelock") is not None:  # JAX's size limit locks the folder with it
-        jax.config.update("jax_compilation_cache_max_size", MAX_BYTES)
+    prune(folder)
     return str(folder)
+
+
+def prune(folder: str | os.PathLike, max_bytes: int | None = None) -> int:
+    """Delete the oldest written entries of the cache `folder` until the rest hold at most
+    `max_bytes` (default MAX_BYTES); returns how many went. An entry another process deletes or writes meanwhile
+    is skipped: at worst that program compiles again."""
+    max_bytes = MAX_BYTES if max_bytes is None else max_bytes
+    entries = []
+    for path in pathlib.Path(folder).glob(f"*{SUFFIX}"):
+        try:
+            st = path.stat()
+        except OSError:
+            continue
+        entries.append((st.st_mtime, path, st.st_size))
+    total = sum(size for _, _, size in entries)
+    removed = 0
+    for _, path, size in sorted(entries, key=lambda e: e[0]):
+        if total <= max_bytes:
+            break
+        for stale in (path, path.with_name(path.name[:-len(SUFFIX)] + "-atime")):
+            with contextlib.suppress(OSError):
+                stale.unlink()
+        total -= size
+        removed += 1
+    return removed

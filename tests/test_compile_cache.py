@@ -64,3 +64,36 @@ def test_jax_own_variable_keeps_its_say_on_what_is_kept(monkeypatch, tmp_path, n
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.5)  # what JAX read from it
     assert compile_cache.enable(min_compile_secs=0.0) == str(tmp_path / "xla")
     assert jax.config.jax_persistent_cache_min_compile_time_secs == 2.5
+
+
+def test_commands_leave_jax_size_limit_off(monkeypatch, tmp_path, no_cache_dir):
+    # JAX's limit locks the folder on every read and write (10 s timeout): off, prune keeps the size
+    saved = jax.config.jax_compilation_cache_max_size
+    monkeypatch.setenv(compile_cache.ENV, str(tmp_path / "xla"))
+    assert compile_cache.enable() == str(tmp_path / "xla")
+    assert jax.config.jax_compilation_cache_max_size == saved == -1
+
+
+def test_prune_drops_the_oldest_written_entries_first(tmp_path):
+    import os
+    for i, name in enumerate(["old", "mid", "new"]):
+        (tmp_path / f"{name}-cache").write_bytes(b"x" * 100)
+        (tmp_path / f"{name}-atime").write_bytes(b"t")
+        os.utime(tmp_path / f"{name}-cache", (1000 + i, 1000 + i))
+    (tmp_path / "notes.txt").write_bytes(b"y" * 1000)  # not an entry: neither counted nor deleted
+    assert compile_cache.prune(tmp_path, max_bytes=300) == 0
+    assert compile_cache.prune(tmp_path, max_bytes=250) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mid-atime", "mid-cache", "new-atime", "new-cache",
+                                                          "notes.txt"]
+    assert compile_cache.prune(tmp_path, max_bytes=0) == 2
+    assert [p.name for p in tmp_path.iterdir()] == ["notes.txt"]
+
+
+def test_enable_prunes_the_folder_it_takes(monkeypatch, tmp_path, no_cache_dir):
+    folder = tmp_path / "xla"
+    folder.mkdir()
+    (folder / "a-cache").write_bytes(b"x" * 10)
+    monkeypatch.setattr(compile_cache, "MAX_BYTES", 5)
+    monkeypatch.setenv(compile_cache.ENV, str(folder))
+    compile_cache.enable()
+    assert not (folder / "a-cache").exists()
