@@ -257,3 +257,92 @@ def test_on_a_gpu_the_network_is_made_beside_the_ideal_tunes(tmp_path, monkeypat
             assert order == [("tune", "tune", None), ("net", False), ("tune", "tune_net", "NET")]
         else:
             assert order == [("net", True), ("tune", "tune", None), ("tune", "tune_net", "NET")]
+
+
+def test_fig4_runs_beside_the_experiments_with_its_lines_labelled(capsys):
+    """The transfer runs in a thread while the main thread goes on (TRANSFER_BESIDE): its lines
+    carry its label, its result and seconds come back, its error is raised to the caller, and
+    sys.stdout is put back, also when the main thread fails first."""
+    import sys
+    import threading
+    started, go = threading.Event(), threading.Event()
+
+    def job(x):
+        started.set()
+        assert go.wait(30)
+        print(f"table\nrow {x}")
+        if x == "bad":
+            raise ValueError("transfer failed")
+        return x * 2
+
+    saved = sys.stdout
+    with reproduce._labelled_stdout() as out:
+        done = reproduce._beside_or_now(True, out, "transfer", job, "ab")
+        assert started.wait(30)  # running while this thread goes on
+        print("experiments line")
+        go.set()
+        (value, secs) = done()
+    assert value == "abab" and secs >= 0 and sys.stdout is saved
+    lines = capsys.readouterr().out.splitlines()
+    assert lines == ["experiments line", "[transfer] table", "[transfer] row ab"]
+    with reproduce._labelled_stdout() as out:
+        failed = reproduce._beside_or_now(True, out, "transfer", job, "bad")
+        with pytest.raises(ValueError, match="transfer failed"):
+            failed()
+    assert capsys.readouterr().out.splitlines() == ["[transfer] table", "[transfer] row bad"]
+    with pytest.raises(RuntimeError):
+        with reproduce._labelled_stdout() as out:
+            raise RuntimeError("experiments failed")
+    assert sys.stdout is saved
+    go.clear()
+    go.set()
+    with reproduce._labelled_stdout() as out:  # not beside: run when asked for, unlabelled
+        started.clear()
+        later = reproduce._beside_or_now(False, out, "transfer", job, "c")
+        assert not started.is_set()
+        assert later()[0] == "cc" and capsys.readouterr().out.splitlines() == ["table", "row c"]
+
+
+def test_on_a_gpu_fig4_runs_while_the_experiments_run(tmp_path, monkeypatch):
+    """main(): where pipelines compile ahead, the transfer (Fig. 4) starts in its own thread
+    before the experiments end; elsewhere it waits for them."""
+    import threading
+    from drsmc_jax import tune as tune_mod
+
+    class Stop(Exception):
+        pass
+
+    seen = []
+    began = threading.Event()
+
+    def fake_actuation(args, cfg, arm, settings, sharding, out, net, tuned):
+        seen.append(("fig4", threading.current_thread() is threading.main_thread(), tuned))
+        began.set()
+        return {}
+
+    def fake_experiments(*a, **k):
+        seen.append(("experiments", began.wait(30 if on else 0.2)))
+        raise Stop
+
+    monkeypatch.setattr(reproduce, "actuation_net", lambda args, cfg, out: tmp_path / "net.npz")
+    monkeypatch.setattr(reproduce.tuning_cli, "load_actuator", lambda path, arm: ("NET", "id"))
+    monkeypatch.setattr(reproduce, "first_ahead", lambda *a, **k: [])
+    loaded = []  # the ideal variant's gains load first, then the network's
+    monkeypatch.setattr(reproduce, "tune_seeds", lambda args, cfg, arm, sh, folder, act=None, act_id="":
+                        {s: {} for s in args.seed_list})
+    monkeypatch.setattr(reproduce, "load_all", lambda arm, paths: loaded.append(1) or
+                        {"drsmc": "tune" if len(loaded) % 2 else "tune_net"})
+    monkeypatch.setattr(reproduce, "actuation", fake_actuation)
+    monkeypatch.setattr(reproduce, "experiments", fake_experiments)
+    monkeypatch.setattr(reproduce, "EXPERIMENTS_AHEAD", False)
+    monkeypatch.setattr(reproduce, "merges_seeds", lambda args: False)
+    for on in (True, False):
+        seen.clear()
+        began.clear()
+        monkeypatch.setattr(tune_mod, "compiles_ahead", lambda: on)
+        with pytest.raises(Stop):
+            reproduce.main(["--out", str(tmp_path / str(on)), "--seeds", "0"])
+        if on:
+            assert sorted(seen, key=str) == [("experiments", True), ("fig4", False, {"ideal": "tune", "mlp": "tune_net"})]
+        else:
+            assert seen == [("experiments", False)]  # the experiments failed first: no Fig. 4

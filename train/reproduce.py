@@ -584,6 +584,49 @@ def actuation(args, cfg, arm, settings, sharding, out: pathlib.Path, net: pathli
     return {"network_val": {k: float(np.mean(v)) for k, v in val.items()}, "transfer": rows}
 
 
+# Where pipelines compile ahead (a GPU), Fig. 4's transfer runs (four programs that compile: 40 s of
+# the resumed call on one H200, 2026-12-25) go in a thread beside the experiments, which do not need
+# them; their lines carry "[transfer]". On the 2-core CPU it saved nothing (paper budget, evaluation
+# of shipped gains, cache off: 116.6 s one after the other, 117.7 s beside; the same metrics).
+TRANSFER_BESIDE = True
+
+
+@contextlib.contextmanager
+def _labelled_stdout():
+    """sys.stdout as a _Labelled stream inside the block (threads that set a label get it on
+    each line); put back on leaving, also on an error."""
+    out = sys.stdout if isinstance(sys.stdout, _Labelled) else _Labelled(sys.stdout)
+    saved, sys.stdout = sys.stdout, out
+    try:
+        yield out
+    finally:
+        sys.stdout = saved
+
+
+def _beside_or_now(beside: bool, out: _Labelled, label: str, fn, *fn_args):
+    """fn(*fn_args) in a thread whose lines `out` labels with `label` if `beside`, else when the
+    returned callable is called; that callable gives (its result, its seconds) or raises what fn
+    raised."""
+    def timed():
+        t0 = time.perf_counter()
+        return fn(*fn_args), time.perf_counter() - t0
+
+    if not beside:  # when asked for, as before the experiments had a thread beside them
+        return timed
+
+    def labelled():
+        out.labels[threading.get_ident()] = label
+        try:
+            return timed()
+        finally:
+            out.labels.pop(threading.get_ident(), None)
+
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=label)
+    job = pool.submit(labelled)
+    pool.shutdown(wait=False)
+    return job.result
+
+
 # ------------------------------------------------------------------------------ main
 def write_csv(path, rows, fields=None):
     fields = fields or sorted({k for r in rows for k in r})
@@ -686,16 +729,19 @@ def main(argv=None):
             w.join()
     timings["tuning_s"] = time.perf_counter() - t0
     twin_label = "network" if net is not None else "ideal"
-    t0 = time.perf_counter()
-    res = experiments(args, cfg, arm, {"sim": gains["ideal"], "twin": gains[twin_label]}, out, ev)
-    timings["evaluation_s"] = time.perf_counter() - t0
-    robust_rows = res.pop("_robust_rows")
-    if net is not None:
+    with _labelled_stdout() as stream:
+        fig4 = None
+        if net is not None:
+            s0 = args.seed_list[0]
+            fig4 = _beside_or_now(TRANSFER_BESIDE and tune.compiles_ahead(), stream, "transfer", lambda: actuation(
+                args, cfg, arm, settings, sharding, out, net,
+                {"ideal": gains["ideal"][s0]["drsmc"], "mlp": gains["network"][s0]["drsmc"]}))
         t0 = time.perf_counter()
-        s0 = args.seed_list[0]
-        res["actuation"] = actuation(args, cfg, arm, settings, sharding, out, net,
-                                     {"ideal": gains["ideal"][s0]["drsmc"], "mlp": gains["network"][s0]["drsmc"]})
-        timings["actuation_s"] = time.perf_counter() - t0
+        res = experiments(args, cfg, arm, {"sim": gains["ideal"], "twin": gains[twin_label]}, out, ev)
+        timings["evaluation_s"] = time.perf_counter() - t0
+        if fig4 is not None:
+            res["actuation"], timings["actuation_s"] = fig4()
+    robust_rows = res.pop("_robust_rows")
     timings["total_s"] = time.perf_counter() - t_start
     dev = jax.devices()[0]
     res["meta"] = {"config": cfg, "config_file": args.config or "configs/default.toml", "overrides": args.set,
