@@ -346,3 +346,46 @@ def test_on_a_gpu_fig4_runs_while_the_experiments_run(tmp_path, monkeypatch):
             assert sorted(seen, key=str) == [("experiments", True), ("fig4", False, {"ideal": "tune", "mlp": "tune_net"})]
         else:
             assert seen == [("experiments", False)]  # the experiments failed first: no Fig. 4
+
+
+def test_the_experiments_warm_up_only_while_something_tunes(tmp_path, monkeypatch):
+    """On a GPU warm_experiments overlaps the last variant's tunes; a resumed run whose every
+    final gains file exists has nothing to overlap, and skips it."""
+    from drsmc_jax import tune as tune_mod
+
+    class Stop(Exception):
+        pass
+
+    warmed = []
+    monkeypatch.setattr(reproduce, "actuation_net", lambda args, cfg, out: tmp_path / "net.npz")
+    monkeypatch.setattr(reproduce.tuning_cli, "load_actuator", lambda path, arm: ("NET", "id"))
+    monkeypatch.setattr(reproduce, "first_ahead", lambda *a, **k: [])
+    monkeypatch.setattr(reproduce, "tune_seeds", lambda args, cfg, arm, sh, folder, act=None, act_id="":
+                        {s: {} for s in args.seed_list})
+    monkeypatch.setattr(reproduce, "load_all", lambda arm, paths: {"drsmc": None})
+    monkeypatch.setattr(reproduce, "warm_experiments", lambda *a, **k: warmed.append(1) or threading_stub())
+    monkeypatch.setattr(reproduce, "experiments", lambda *a, **k: (_ for _ in ()).throw(Stop()))
+    monkeypatch.setattr(reproduce, "merges_seeds", lambda args: False)
+    monkeypatch.setattr(tune_mod, "compiles_ahead", lambda: True)
+    out = tmp_path / "run"
+    for v in ("tune", "tune_net"):
+        for s in (0, 1):
+            for p in reproduce.gain_files(out / v / f"seed{s}").values():
+                p.parent.mkdir(parents=True, exist_ok=True)
+                p.write_text("{}")
+    last = out / "tune_net" / "seed1" / "drsmc.json"
+    last.unlink()  # the network variant's last pipeline still to tune
+    for finished, resume in ((False, True), (True, True), (True, False)):
+        if finished:
+            last.write_text("{}")
+        warmed.clear()
+        with pytest.raises(Stop):
+            reproduce.main(["--out", str(out), "--seeds", "0,1"] + (["--resume"] if resume else []))
+        assert warmed == ([] if finished and resume else [1]), (finished, resume)
+
+
+def threading_stub():
+    import threading
+    t = threading.Thread(target=lambda: None)
+    t.start()
+    return t

@@ -113,6 +113,13 @@ def gain_files(folder: pathlib.Path) -> dict:
     return {n: folder / f"{n}.json" for n in NAMES}
 
 
+def left_to_tune(args, folder: pathlib.Path) -> bool:
+    """Whether any tuning seed's pipelines under `folder` will tune (a resumed run keeps the
+    controllers whose final gains exist)."""
+    return not args.skip_tune and any(not (args.resume and p.is_file())
+                                      for s in args.seed_list for p in gain_files(folder / f"seed{s}").values())
+
+
 def tune_seed(args, cfg, arm, sharding, seed: int, out: pathlib.Path, actuator=None, actuator_id: str = "",
               ahead: bool = True) -> dict:
     """The four pipelines for one tuning seed (`actuator` in the loop, default ideal); a
@@ -439,7 +446,9 @@ def _experiment_jobs(args, cfg, arm):
 
 # Where pipelines compile ahead (a GPU), the experiments' batches run once on the default gains in
 # threads while the network's tunes run (warm_experiments), so their compiles are done when the
-# tuned gains arrive; on the GPU host the experiments were compile-bound (165 s, 2026-12-22).
+# tuned gains arrive; on the GPU host the experiments were compile-bound (165 s, 2026-12-22). Not
+# where nothing is left to tune: in a resumed call on one H200 (2026-12-25) the warm-up held the
+# experiments back 29 s, then they ran their 16 s again.
 EXPERIMENTS_AHEAD = True
 
 
@@ -710,7 +719,7 @@ def main(argv=None):
             if label == "network" and net_job is not None:
                 net, more = net_job.result()  # its failure stops the run here, the ideal tunes kept
                 ahead += more
-            if label == variants[-1][0] and EXPERIMENTS_AHEAD and tune.compiles_ahead() and not args.skip_tune:
+            if label == variants[-1][0] and EXPERIMENTS_AHEAD and tune.compiles_ahead() and left_to_tune(args, out / tname):
                 start = {n: cfglib.default_gains(cfg, controllers.make(n, arm), arm.nj, arm) for n in NAMES}
                 both = {s: start for s in args.seed_list}
                 ahead.append(warm_experiments(args, cfg, arm, ev, {"sim": both, "twin": both}))
