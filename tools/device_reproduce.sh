@@ -5,7 +5,9 @@
 # The run folder comes back as $OUT/reproduce_paper.tgz (the device returns 8 files at most, 16 MiB
 # each, so one archive, without the twin's excitation log) with its log. To continue an unfinished
 # run in the next call, put that archive at .repro/reproduce_paper.tgz here (ignored:
-# `echo /.repro/ >> .git/info/exclude`) and carry ".repro" with ".whl": the script unpacks it and
+# `echo /.repro/ >> .git/info/exclude`) and carry ".repro" with ".whl" (on the same warm machine,
+# ".repro" alone: the tree, the wheels and the archive pass the 64 MiB a call carries, and the
+# wheels are installed there already, tools/device_env.sh): the script unpacks it and
 # adds --resume (finished tunes are kept, a stage cut short continues from its last checkpoint,
 # written atomically). The compilation cache travels the same way (.repro/xla-cache.tgz, from
 # $OUT/xla-cache.tgz when under 12 MiB): a resumed call on a fresh machine then reads its kernels
