@@ -44,6 +44,7 @@ def test_reproduce_writes_the_folder_and_its_report_comes_from_the_run(tmp_path,
     js = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict JSON constant {c} in metrics.json"))
     js = io_util.restore_nonfinite(js)  # null + "<key>_reason" back to inf, as train.report reads it
     rep = (tmp_path / "report.md").read_text()
+    assert js["meta"]["gains"]["0"]["drsmc"] == "gains/seed0/drsmc.json"  # relative to the folder
     assert set(js["conventions"]) == set(CONVS)
     for conv in CONVS:
         for table, key in (("table1", "ess"), ("table1", "overshoot"), ("table2", "M_a")):

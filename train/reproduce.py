@@ -733,7 +733,8 @@ def main(argv=None):
                 gdir.mkdir(parents=True, exist_ok=True)
                 for n, p in paths.items():
                     shutil.copyfile(p, gdir / f"{n}.json")
-                gain_paths[label][s] = {n: str(gdir / f"{n}.json") for n in paths}
+                # relative to the run folder, so metrics.json names them wherever the folder goes
+                gain_paths[label][s] = {n: str((gdir / f"{n}.json").relative_to(out)) for n in paths}
         for w in ahead:
             w.join()
     timings["tuning_s"] = time.perf_counter() - t0
