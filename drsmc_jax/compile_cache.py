@@ -72,8 +72,8 @@ def enable(default: str | os.PathLike | None = None, min_compile_secs: float | N
 
 def prune(folder: str | os.PathLike, max_bytes: int | None = None) -> int:
     """Delete the oldest written entries of the cache `folder` until the rest hold at most
-    `max_bytes` (default MAX_BYTES); returns how many went. An entry another process deletes or writes meanwhile
-    is skipped: at worst that program compiles again."""
+    `max_bytes` (default MAX_BYTES); returns how many went. An entry another process deletes
+    or writes meanwhile is skipped: at worst that program compiles again."""
     max_bytes = MAX_BYTES if max_bytes is None else max_bytes
     entries = []
     for path in pathlib.Path(folder).glob(f"*{SUFFIX}"):
