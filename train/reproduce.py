@@ -113,11 +113,16 @@ def gain_files(folder: pathlib.Path) -> dict:
     return {n: folder / f"{n}.json" for n in NAMES}
 
 
+def to_tune(args, folder: pathlib.Path, names=NAMES) -> list:
+    """Of `names`, the controllers one seed's folder has still to tune: a resumed run keeps
+    those whose final gains exist."""
+    paths = gain_files(folder)
+    return [n for n in names if not (args.resume and paths[n].is_file())]
+
+
 def left_to_tune(args, folder: pathlib.Path) -> bool:
-    """Whether any tuning seed's pipelines under `folder` will tune (a resumed run keeps the
-    controllers whose final gains exist)."""
-    return not args.skip_tune and any(not (args.resume and p.is_file())
-                                      for s in args.seed_list for p in gain_files(folder / f"seed{s}").values())
+    """Whether any tuning seed's pipelines under `folder` will tune."""
+    return not args.skip_tune and any(to_tune(args, folder / f"seed{s}") for s in args.seed_list)
 
 
 def tune_seed(args, cfg, arm, sharding, seed: int, out: pathlib.Path, actuator=None, actuator_id: str = "",
@@ -132,7 +137,7 @@ def tune_seed(args, cfg, arm, sharding, seed: int, out: pathlib.Path, actuator=N
     a = copy.copy(args)
     a.out = str(out)
     paths = gain_files(out)
-    todo = [n for n in NAMES if not (args.resume and paths[n].is_file())]
+    todo = to_tune(args, out)
     for name, nxt in zip(todo, todo[1:] + [None]):  # the next one's programs compile meanwhile
         r = pipeline.run_one(a, cfg_s, arm, settings, sharding, name, actuator, actuator_id,
                              then=nxt if ahead else None, ahead=ahead)
@@ -154,7 +159,8 @@ def merges_seeds(args) -> bool:
 
 
 class _Labelled:
-    """sys.stdout while seeds tune in threads: each seed thread's lines start with its label."""
+    """sys.stdout while seeds tune in threads (or Fig. 4 runs beside the experiments): each
+    labelled thread's lines start with its label."""
 
     def __init__(self, stream):
         self.stream, self.labels, self.partial = stream, {}, {}
@@ -179,6 +185,27 @@ class _Labelled:
     def __getattr__(self, name):
         return getattr(self.stream, name)
 
+    @contextlib.contextmanager
+    def label(self, label: str):
+        """The calling thread's lines carry `label` inside this block."""
+        self.labels[threading.get_ident()] = label
+        try:
+            yield
+        finally:
+            self.labels.pop(threading.get_ident(), None)
+
+
+@contextlib.contextmanager
+def _labelled_stdout():
+    """sys.stdout as a _Labelled stream inside the block (threads that set a label get it on
+    each line); put back on leaving, also on an error."""
+    out = sys.stdout if isinstance(sys.stdout, _Labelled) else _Labelled(sys.stdout)
+    saved, sys.stdout = sys.stdout, out
+    try:
+        yield out
+    finally:
+        sys.stdout = saved
+
 
 def tune_seeds(args, cfg, arm, sharding, folder: pathlib.Path, actuator=None, actuator_id: str = "") -> dict:
     """{seed: tune_seed's paths} for every tuning seed: in threads whose searches share launches
@@ -186,24 +213,18 @@ def tune_seeds(args, cfg, arm, sharding, folder: pathlib.Path, actuator=None, ac
     if not merges_seeds(args):
         return {s: tune_seed(args, cfg, arm, sharding, s, folder / f"seed{s}", actuator, actuator_id)
                 for s in args.seed_list}
-    out = sys.stdout if isinstance(sys.stdout, _Labelled) else _Labelled(sys.stdout)
 
-    def one(s):
-        out.labels[threading.get_ident()] = f"seed {s}"
-        try:  # the seeds share their programs: the first seed's pipelines compile them ahead
+    def one(out, s):
+        # the seeds share their programs: the first seed's pipelines compile them ahead
+        with out.label(f"seed {s}"):
             return tune_seed(args, cfg, arm, sharding, s, folder / f"seed{s}", actuator, actuator_id,
                              ahead=s == args.seed_list[0])
-        finally:
-            out.labels.pop(threading.get_ident(), None)
 
-    saved, sys.stdout = sys.stdout, out
     n0 = seed_merge.totals()
-    try:
-        with concurrent.futures.ThreadPoolExecutor(max_workers=len(args.seed_list)) as pool:
-            futures = {s: pool.submit(one, s) for s in args.seed_list}
-            paths = {s: f.result() for s, f in futures.items()}  # a seed's failure is raised here
-    finally:
-        sys.stdout = saved
+    with _labelled_stdout() as out, \
+            concurrent.futures.ThreadPoolExecutor(max_workers=len(args.seed_list)) as pool:
+        futures = {s: pool.submit(one, out, s) for s in args.seed_list}
+        paths = {s: f.result() for s, f in futures.items()}  # a seed's failure is raised here
     n = {k: v - n0[k] for k, v in seed_merge.totals().items()}
     print(f"seed batching: seeds {args.seed_list} tuned in threads; {n['shared']} of {n['launches']} kernel "
           f"launches carried more than one call ({n['calls']} calls)")
@@ -223,8 +244,7 @@ def first_ahead(args, cfg, arm, sharding, actuator, folder: pathlib.Path, names=
     s0 = args.seed_list[0]
     if args.skip_tune or not api.PRECOMPILE:
         return []
-    done = gain_files(folder / f"seed{s0}")
-    todo = [n for n in (names or NAMES[:1]) if not (args.resume and done[n].is_file())]
+    todo = to_tune(args, folder / f"seed{s0}", names or NAMES[:1])
     cfg_s = copy.deepcopy(cfg)
     cfg_s["tune"]["seed"] = s0
     settings = tune.settings_from_config(cfg_s)
@@ -600,18 +620,6 @@ def actuation(args, cfg, arm, settings, sharding, out: pathlib.Path, net: pathli
 TRANSFER_BESIDE = True
 
 
-@contextlib.contextmanager
-def _labelled_stdout():
-    """sys.stdout as a _Labelled stream inside the block (threads that set a label get it on
-    each line); put back on leaving, also on an error."""
-    out = sys.stdout if isinstance(sys.stdout, _Labelled) else _Labelled(sys.stdout)
-    saved, sys.stdout = sys.stdout, out
-    try:
-        yield out
-    finally:
-        sys.stdout = saved
-
-
 def _beside_or_now(beside: bool, out: _Labelled, label: str, fn, *fn_args):
     """fn(*fn_args) in a thread whose lines `out` labels with `label` if `beside`, else when the
     returned callable is called; that callable gives (its result, its seconds) or raises what fn
@@ -624,16 +632,18 @@ def _beside_or_now(beside: bool, out: _Labelled, label: str, fn, *fn_args):
         return timed
 
     def labelled():
-        out.labels[threading.get_ident()] = label
-        try:
+        with out.label(label):
             return timed()
-        finally:
-            out.labels.pop(threading.get_ident(), None)
 
-    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=label)
-    job = pool.submit(labelled)
+    return _in_thread(label, labelled).result
+
+
+def _in_thread(name: str, fn):
+    """fn() started in a thread of its own; its Future (the thread ends with the job)."""
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=name)
+    job = pool.submit(fn)
     pool.shutdown(wait=False)
-    return job.result
+    return job
 
 
 # ------------------------------------------------------------------------------ main
@@ -705,9 +715,7 @@ def main(argv=None):
         beside = not args.skip_actuator and not args.skip_tune and NET_BESIDE and tune.compiles_ahead()
         net_job, ahead = None, []
         if beside:  # only the network variant needs it: made beside the ideal tunes
-            net_pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="network")
-            net_job = net_pool.submit(make_net)
-            net_pool.shutdown(wait=False)  # the job runs on; its thread ends with it
+            net_job = _in_thread("network", make_net)
         elif not args.skip_actuator:  # first: the robot's gains are tuned through it
             # (with nothing to overlap, the first pipeline would compile the same programs beside them)
             ahead = first_ahead(args, cfg, arm, sharding, None, out / "tune")
@@ -719,7 +727,8 @@ def main(argv=None):
             if label == "network" and net_job is not None:
                 net, more = net_job.result()  # its failure stops the run here, the ideal tunes kept
                 ahead += more
-            if label == variants[-1][0] and EXPERIMENTS_AHEAD and tune.compiles_ahead() and left_to_tune(args, out / tname):
+            if (label == variants[-1][0] and EXPERIMENTS_AHEAD and tune.compiles_ahead()
+                    and left_to_tune(args, out / tname)):
                 start = {n: cfglib.default_gains(cfg, controllers.make(n, arm), arm.nj, arm) for n in NAMES}
                 both = {s: start for s in args.seed_list}
                 ahead.append(warm_experiments(args, cfg, arm, ev, {"sim": both, "twin": both}))
